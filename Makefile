@@ -1,0 +1,33 @@
+# spmt-rl: two commands. `make install` sets up .venv; `make test` runs the default test suite.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+PIP := $(VENV)/bin/pip
+STAMP := $(VENV)/.installed
+
+.PHONY: install test test-slow lint bench clean
+
+install: $(STAMP)
+
+# torch 2.13.0 (the CPU wheel on this machine) goes in first, so no other dependency can pull a CUDA build.
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PIP) install --upgrade pip
+	$(PIP) install torch==2.13.0
+	$(PIP) install -e '.[dev]'
+	touch $(STAMP)
+
+test: install
+	$(PY) -m pytest -q
+
+test-slow: install
+	$(PY) -m pytest -q -m slow
+
+lint: install
+	$(VENV)/bin/ruff check .
+
+bench: install
+	$(PY) benchmarks/bench_moments.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache

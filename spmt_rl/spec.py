@@ -1,0 +1,195 @@
+"""How an environment describes itself to a learner.
+
+A learner (the SPMT-PILCO agent, a baseline) needs to know the state layout, which state
+dimensions are angles (they enter GP and policy inputs as sin/cos), the control bound, how a target
+``tau`` embeds in state space and the saturating cost. :class:`GoalEnvSpec` carries exactly that,
+with named dimensions, so that no learner hard-codes index lists.
+
+Conventions
+-----------
+* The *augmented state* is the state followed by ``[sin, cos]`` of every angle, in the order of
+  :attr:`GoalEnvSpec.angle_names` (the original PILCO's convention): for the cart-pole
+  ``(x, x_dot, theta_dot, theta, sin(theta), cos(theta))``.
+* The *target* ``tau`` (``T`` numbers, :attr:`target_names`) is what a user asks for; its state-space
+  image is ``target_state(tau) = target_offset + target_embedding @ tau`` (a state in which the task
+  is solved). Its augmented image is the cost's centre.
+* The cost is saturating (``../shared/design/MATH.md`` section 4) on the augmented state:
+  ``c(z) = 1 - exp(-(z - z*)^T W (z - z*) / (2 w^2))`` with ``W = cost_weight`` and ``w = cost_width``.
+* The Gymnasium ``desired_goal`` observation maps to the target linearly:
+  ``tau = goal_to_target @ desired_goal``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["GoalEnvSpec"]
+
+
+def _frozen(a, shape: tuple[int, ...], name: str) -> np.ndarray:
+    arr = np.array(a, dtype=np.float64)
+    if arr.shape != shape:
+        raise ValueError(f"GoalEnvSpec.{name} must have shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"GoalEnvSpec.{name} must be finite")
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class GoalEnvSpec:
+    """Typed self-description of a goal-conditioned environment.
+
+    Attributes:
+        state_names: names of the ``D`` state dimensions, in the order of the ``observation`` vector.
+        angle_names: the state dimensions that are angles (a subset of ``state_names``).
+        action_names: names of the ``F`` control dimensions.
+        action_bound: ``(F,)`` symmetric control bound ``u_max``: actions lie in ``[-u_max, u_max]``.
+        target_names: names of the ``T`` target coordinates.
+        target_embedding: ``(D, T)`` matrix, see :meth:`target_state`.
+        target_offset: ``(D,)`` state-space offset, see :meth:`target_state`.
+        goal_to_target: ``(T, G)`` matrix mapping a ``desired_goal`` observation to the target.
+        cost_weight: ``(D + 2A, D + 2A)`` symmetric PSD weight ``W`` of the saturating cost on the
+            augmented state (``A`` angles), before division by ``cost_width ** 2``.
+        cost_width: width ``w`` of the saturating cost.
+        dt: control period in seconds.
+        start_mean: ``(D,)`` mean of the start-state distribution.
+        start_cov: ``(D, D)`` covariance of the start-state distribution.
+        target_low: ``(T,)`` lower end of the admissible target range.
+        target_high: ``(T,)`` upper end of the admissible target range.
+    """
+
+    state_names: tuple[str, ...]
+    angle_names: tuple[str, ...]
+    action_names: tuple[str, ...]
+    action_bound: np.ndarray
+    target_names: tuple[str, ...]
+    target_embedding: np.ndarray
+    target_offset: np.ndarray
+    goal_to_target: np.ndarray
+    cost_weight: np.ndarray
+    cost_width: float
+    dt: float
+    start_mean: np.ndarray
+    start_cov: np.ndarray
+    target_low: np.ndarray
+    target_high: np.ndarray
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        for name in ("state_names", "angle_names", "action_names", "target_names"):
+            names = tuple(getattr(self, name))
+            if len(set(names)) != len(names):
+                raise ValueError(f"GoalEnvSpec.{name} has duplicates: {names}")
+            set_(self, name, names)
+        unknown = [a for a in self.angle_names if a not in self.state_names]
+        if unknown:
+            raise ValueError(f"GoalEnvSpec.angle_names {unknown} are not state names {self.state_names}")
+        D, F, T, A = self.state_dim, self.action_dim, self.target_dim, len(self.angle_names)
+        set_(self, "action_bound", _frozen(self.action_bound, (F,), "action_bound"))
+        if np.any(self.action_bound <= 0):
+            raise ValueError(f"GoalEnvSpec.action_bound must be positive, got {self.action_bound}")
+        set_(self, "target_embedding", _frozen(self.target_embedding, (D, T), "target_embedding"))
+        set_(self, "target_offset", _frozen(self.target_offset, (D,), "target_offset"))
+        g2t = np.asarray(self.goal_to_target, dtype=np.float64)
+        set_(self, "goal_to_target", _frozen(g2t, (T, g2t.shape[-1] if g2t.ndim == 2 else -1), "goal_to_target"))
+        W = _frozen(self.cost_weight, (D + 2 * A, D + 2 * A), "cost_weight")
+        if not np.allclose(W, W.T) or np.linalg.eigvalsh(W).min() < -1e-10 * max(1.0, np.abs(W).max()):
+            raise ValueError("GoalEnvSpec.cost_weight must be symmetric positive semi-definite")
+        set_(self, "cost_weight", W)
+        if not self.cost_width > 0:
+            raise ValueError(f"GoalEnvSpec.cost_width must be positive, got {self.cost_width}")
+        if not self.dt > 0:
+            raise ValueError(f"GoalEnvSpec.dt must be positive, got {self.dt}")
+        set_(self, "start_mean", _frozen(self.start_mean, (D,), "start_mean"))
+        set_(self, "start_cov", _frozen(self.start_cov, (D, D), "start_cov"))
+        set_(self, "target_low", _frozen(self.target_low, (T,), "target_low"))
+        set_(self, "target_high", _frozen(self.target_high, (T,), "target_high"))
+        if np.any(self.target_low > self.target_high):
+            raise ValueError("GoalEnvSpec.target_low must not exceed target_high")
+
+    # ----------------------------------------------------------------- sizes and indices
+    @property
+    def state_dim(self) -> int:
+        """``D``, the number of state dimensions."""
+        return len(self.state_names)
+
+    @property
+    def action_dim(self) -> int:
+        """``F``, the number of control dimensions."""
+        return len(self.action_names)
+
+    @property
+    def target_dim(self) -> int:
+        """``T``, the number of target coordinates."""
+        return len(self.target_names)
+
+    @property
+    def goal_dim(self) -> int:
+        """``G``, the size of the ``desired_goal`` observation."""
+        return self.goal_to_target.shape[1]
+
+    @property
+    def angle_dims(self) -> tuple[int, ...]:
+        """Indices of the angle dimensions in the state vector."""
+        return tuple(self.state_names.index(a) for a in self.angle_names)
+
+    @property
+    def non_angle_dims(self) -> tuple[int, ...]:
+        """Indices of the state dimensions that are not angles, in state order."""
+        return tuple(i for i, n in enumerate(self.state_names) if n not in self.angle_names)
+
+    @property
+    def augmented_names(self) -> tuple[str, ...]:
+        """Names of the augmented state: the state, then ``sin(a), cos(a)`` for every angle ``a``."""
+        trig = tuple(f"{f}({a})" for a in self.angle_names for f in ("sin", "cos"))
+        return self.state_names + trig
+
+    def index(self, name: str) -> int:
+        """Index of a named dimension of the augmented state (which starts with the state)."""
+        try:
+            return self.augmented_names.index(name)
+        except ValueError:
+            raise ValueError(f"unknown dimension {name!r}; known: {self.augmented_names}") from None
+
+    # ----------------------------------------------------------------- maps (numpy, batched)
+    def augment(self, state: np.ndarray) -> np.ndarray:
+        """Append ``[sin, cos]`` of each angle: ``(..., D) -> (..., D + 2A)``."""
+        state = np.asarray(state, dtype=np.float64)
+        ang = state[..., list(self.angle_dims)]
+        trig = np.stack([np.sin(ang), np.cos(ang)], axis=-1).reshape(*ang.shape[:-1], -1)
+        return np.concatenate([state, trig], axis=-1)
+
+    def target_state(self, target: np.ndarray) -> np.ndarray:
+        """State-space image of targets: ``(..., T) -> (..., D)``."""
+        target = np.asarray(target, dtype=np.float64)
+        if target.shape[-1:] != (self.target_dim,):
+            raise ValueError(f"target must end in ({self.target_dim},), got shape {target.shape}")
+        return self.target_offset + target @ self.target_embedding.T
+
+    def target_from_goal(self, desired_goal: np.ndarray) -> np.ndarray:
+        """Target from a ``desired_goal`` observation: ``(..., G) -> (..., T)``."""
+        desired_goal = np.asarray(desired_goal, dtype=np.float64)
+        return desired_goal @ self.goal_to_target.T
+
+    def cost(self, state: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """The saturating cost of states for targets (numpy, broadcasting): ``(..., D), (..., T) -> (...)``."""
+        diff = self.augment(state) - self.augment(self.target_state(target))
+        quad = np.einsum("...i,ij,...j->...", diff, self.cost_weight, diff)
+        return 1.0 - np.exp(-0.5 * quad / self.cost_width**2)
+
+    def check_target(self, target) -> np.ndarray:
+        """Validate a target (finite, right size, in range); return it as a float64 ``(T,)`` array."""
+        arr = np.atleast_1d(np.asarray(target, dtype=np.float64))
+        if arr.shape != (self.target_dim,):
+            raise ValueError(f"target must have {self.target_dim} element(s) {self.target_names}, got shape {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"target must be finite, got {arr}")
+        if np.any(arr < self.target_low) or np.any(arr > self.target_high):
+            raise ValueError(
+                f"target {arr.tolist()} outside the admissible range "
+                f"[{self.target_low.tolist()}, {self.target_high.tolist()}]"
+            )
+        return arr
