@@ -94,7 +94,11 @@ class GoalEnvSpec:
         set_(self, "target_embedding", _frozen(self.target_embedding, (D, T), "target_embedding"))
         set_(self, "target_offset", _frozen(self.target_offset, (D,), "target_offset"))
         g2t = np.asarray(self.goal_to_target, dtype=np.float64)
-        set_(self, "goal_to_target", _frozen(g2t, (T, g2t.shape[-1] if g2t.ndim == 2 else -1), "goal_to_target"))
+        set_(
+            self,
+            "goal_to_target",
+            _frozen(g2t, (T, g2t.shape[-1] if g2t.ndim == 2 else -1), "goal_to_target"),
+        )
         W = _frozen(self.cost_weight, (D + 2 * A, D + 2 * A), "cost_weight")
         if not np.allclose(W, W.T) or np.linalg.eigvalsh(W).min() < -1e-10 * max(1.0, np.abs(W).max()):
             raise ValueError("GoalEnvSpec.cost_weight must be symmetric positive semi-definite")
@@ -175,7 +179,7 @@ class GoalEnvSpec:
         return desired_goal @ self.goal_to_target.T
 
     def cost(self, state: np.ndarray, target: np.ndarray) -> np.ndarray:
-        """The saturating cost of states for targets (numpy, broadcasting): ``(..., D), (..., T) -> (...)``."""
+        """Saturating cost of states for targets (numpy, broadcasting): ``(..., D), (..., T) -> (...)``."""
         diff = self.augment(state) - self.augment(self.target_state(target))
         quad = np.einsum("...i,ij,...j->...", diff, self.cost_weight, diff)
         return 1.0 - np.exp(-0.5 * quad / self.cost_width**2)
@@ -184,7 +188,9 @@ class GoalEnvSpec:
         """Validate a target (finite, right size, in range); return it as a float64 ``(T,)`` array."""
         arr = np.atleast_1d(np.asarray(target, dtype=np.float64))
         if arr.shape != (self.target_dim,):
-            raise ValueError(f"target must have {self.target_dim} element(s) {self.target_names}, got shape {arr.shape}")
+            raise ValueError(
+                f"target must have {self.target_dim} element(s) {self.target_names}, got shape {arr.shape}"
+            )
         if not np.all(np.isfinite(arr)):
             raise ValueError(f"target must be finite, got {arr}")
         if np.any(arr < self.target_low) or np.any(arr > self.target_high):
