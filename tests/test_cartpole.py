@@ -13,14 +13,14 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 from scipy.integrate import solve_ivp  # noqa: E402
+
+import spmt_rl  # noqa: E402,F401
 from spmt_rl.envs.cartpole import (  # noqa: E402
     CartPoleParams,
     SPMTCartPoleEnv,
     cartpole_spec,
     cartpole_step,
 )
-
-import spmt_rl  # noqa: E402,F401
 
 P = CartPoleParams()
 

@@ -14,7 +14,8 @@ from spmt_rl.spec import GoalEnvSpec
 
 def test_subpackages_install_under_spmt_rl(tmp_path):
     subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(tmp_path), "."],
+        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation"]
+        + ["-w", str(tmp_path), "."],
         check=True,
         capture_output=True,
     )
