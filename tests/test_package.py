@@ -23,6 +23,7 @@ def test_subpackages_install_under_spmt_rl(tmp_path):
     names = zipfile.ZipFile(wheel).namelist()
     assert {n.split("/")[0] for n in names} == {"spmt_rl", f"spmt_rl-{spmt_rl.__version__}.dist-info"}
     assert "spmt_rl/envs/cartpole.py" in names and "spmt_rl/agents/__init__.py" in names
+    assert "spmt_rl/envs/assets/lynx_al5d.urdf" in names  # package data for the arm
 
 
 def _spec_kwargs(**over):
