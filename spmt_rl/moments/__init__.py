@@ -1,1 +1,43 @@
-"""Analytic moment matching."""
+"""Analytic moment matching: Gaussian in, Gaussian out (MATH.md sections 0-6).
+
+Every transform takes a Gaussian ``mean: (..., D)``, ``cov: (..., D, D)`` with any leading batch
+dimensions (broadcast between the two) and returns ``(M, V, C)``: the output mean ``(..., E)``, the
+output covariance ``(..., E, E)`` and the input-output cross-covariance ``C = cov[x, y]: (..., D, E)``.
+With ``solved_cross=True`` the third output is ``S^{-1} C`` instead (the expected Jacobian, computed
+analytically, also for singular ``S``); :func:`join` uses it to append an output to a larger Gaussian
+(see :mod:`spmt_rl.moments.joining`).
+
+Conventions:
+    * float64 only: every tensor argument must be ``torch.float64`` (a ``ValueError`` otherwise; no
+      silent casts). Python scalars are accepted where a scalar is documented.
+    * ``validate=True`` (default) checks shapes, dtype, finiteness, positivity of lengthscales and
+      variances, symmetry and (cheaply, with one batched ``cholesky_ex``) positive semi-definiteness
+      of covariances; each failure raises ``ValueError`` naming the argument. ``validate=False``
+      skips all but the shape checks needed to run.
+    * Only the symmetric part of an input covariance is used by the GP kernel.
+"""
+
+from spmt_rl.moments.gp import GPFactors, gp_factors, gp_moments, gp_moments_from_factors
+from spmt_rl.moments.joining import cross_cov, join, marginal
+from spmt_rl.moments.transforms import (
+    affine_moments,
+    saturating_cost,
+    sin_moments,
+    state_target_joint,
+    trig_moments,
+)
+
+__all__ = [
+    "GPFactors",
+    "affine_moments",
+    "cross_cov",
+    "gp_factors",
+    "gp_moments",
+    "gp_moments_from_factors",
+    "join",
+    "marginal",
+    "saturating_cost",
+    "sin_moments",
+    "state_target_joint",
+    "trig_moments",
+]

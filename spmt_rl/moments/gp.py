@@ -1,0 +1,295 @@
+"""Exact moment matching of independent SE-ARD GPs at a Gaussian input (MATH.md section 1).
+
+Conventions: ``E`` independent GPs ``f_a`` with kernels ``k_a(x, x') = s_a^2 exp(-1/2 (x - x')^T
+L_a^{-1} (x - x'))``, ``L_a = diag(l_a^2)``, on ``N`` support points ``X``. The input is
+``x ~ N(m, S)``. The moments are those of the latent ``f(x)`` (no observation noise).
+
+Numerical forms (all float64, no inverse of the possibly singular ``S`` is ever formed):
+
+* mean terms: ``B_a = I + L_a^{-1/2} S L_a^{-1/2}`` (SPD for any PSD ``S``) replaces
+  ``S L_a^{-1} + I`` (same determinant) and ``(S + L_a)^{-1} = L_a^{-1/2} B_a^{-1} L_a^{-1/2}``;
+* pair terms: with ``P = (L_a^{-1} + L_b^{-1})^{1/2}``, ``T = I + P S P`` (SPD) gives
+  ``|R| = |T|`` and ``R^{-1} S = P^{-1} T^{-1} (P S P) P^{-1}``;
+* the ``N x N`` matrix ``Q_ab`` is ``exp(alpha_i + gamma_j + P_i^T R_j)`` with all its factors
+  (``k_a(X_i, m) k_b(X_j, m) |R|^{-1/2}`` included) combined in the exponent, evaluated by one GEMM
+  (``alpha``/``gamma`` ride along as two extra columns) and an in-place ``exp``; that part runs in
+  the custom autograd Function of :mod:`spmt_rl.moments._kernel`, the ``O(N D^2)`` rest in autograd.
+
+The third output is ``C = cov[x, f(x)]``, or with ``solved_cross=True`` the *solved* cross-covariance
+``S^{-1} C``, which equals the expected Jacobian ``E[d m(x) / dx]^T`` (Stein's lemma) and is computed
+analytically, so it is well defined for singular ``S`` (see :mod:`spmt_rl.moments.joining`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from spmt_rl.moments import _validate as v
+from spmt_rl.moments._kernel import Pairs, contract, contract_autograd, upper_pairs
+
+__all__ = ["GPFactors", "gp_factors", "gp_moments", "gp_moments_from_factors"]
+
+Contract = Callable[[Tensor, Tensor, Tensor, "Tensor | None", Pairs], tuple[Tensor, Tensor]]
+
+
+class GPFactors(NamedTuple):
+    """What moment matching needs from a GP (the arguments of :func:`gp_moments_from_factors`).
+
+    Attributes:
+        support: `(N, D)` support points (training inputs, inducing inputs or RBF centres).
+        beta: `(E, N)` weights, the posterior mean is ``m_a(x) = k_a(x, X) beta_a``.
+        lengthscales: `(E, D)` SE-ARD lengthscales ``l`` (not squared, not log).
+        signal_var: `(E,)` signal variances ``s^2``.
+        inv_kernel: `(E, N, N)` matrices ``W_a`` with latent predictive variance
+            ``s_a^2 - k_a(x)^T W_a k_a(x)``, or None for a deterministic GP / RBF network.
+    """
+
+    support: Tensor
+    beta: Tensor
+    lengthscales: Tensor
+    signal_var: Tensor
+    inv_kernel: Tensor | None
+
+
+def _se_kernel(x1: Tensor, x2: Tensor, lengthscales: Tensor, signal_var: Tensor) -> Tensor:
+    """SE-ARD kernel matrices ``(E, N1, N2)`` of ``x1: (N1, D)``, ``x2: (N2, D)``."""
+    a = x1[None] / lengthscales[:, None, :]
+    b = x2[None] / lengthscales[:, None, :]
+    d2 = (a.square().sum(-1)[:, :, None] + b.square().sum(-1)[:, None, :] - 2 * a @ b.mT).clamp_min(0)
+    return signal_var[:, None, None] * torch.exp(-0.5 * d2)
+
+
+def gp_factors(inputs: Tensor, targets: Tensor, lengthscales: Tensor, signal_var: Tensor, noise_var: Tensor,
+               *, validate: bool = True) -> GPFactors:
+    """Factors of ``E`` independent exact GPs: ``beta_a = (K_a + n_a^2 I)^{-1} y_a``,
+    ``W_a = (K_a + n_a^2 I)^{-1}``.
+
+    Computed via a Cholesky factorisation in float64 and differentiable with respect to every input.
+
+    Args:
+        inputs: `(N, D)` training inputs.
+        targets: `(N, E)` training targets.
+        lengthscales: `(E, D)` lengthscales ``l`` (positive).
+        signal_var: `(E,)` signal variances ``s^2`` (positive).
+        noise_var: `(E,)` noise variances ``n^2`` (positive).
+        validate: check the arguments (shapes, dtype, finiteness, positivity).
+
+    Returns:
+        :class:`GPFactors` with ``support = inputs`` and ``inv_kernel: (E, N, N)``.
+
+    Raises:
+        ValueError: on bad arguments or when a kernel matrix is not numerically positive definite.
+    """
+    if validate:
+        _check_gp_args(inputs, targets, lengthscales, signal_var, noise_var)
+    n = inputs.shape[0]
+    k = _se_kernel(inputs, inputs, lengthscales, signal_var)
+    k = k + noise_var[:, None, None] * torch.eye(n, dtype=k.dtype, device=k.device)
+    chol, info = torch.linalg.cholesky_ex(k)
+    if bool((info != 0).any()):
+        raise ValueError("the kernel matrix K + noise_var * I is not positive definite "
+                         f"(noise_var = {noise_var.detach().tolist()}); increase noise_var")
+    beta = torch.cholesky_solve(targets.mT[..., None], chol)[..., 0]
+    inv_kernel = torch.cholesky_inverse(chol)
+    return GPFactors(inputs, beta, lengthscales, signal_var, 0.5 * (inv_kernel + inv_kernel.mT))
+
+
+def _check_gp_args(inputs, targets, lengthscales, signal_var, noise_var) -> None:
+    v.check_tensor("inputs", inputs, ndim=2)
+    v.check_tensor("targets", targets, ndim=2)
+    n, d = inputs.shape
+    e = targets.shape[1]
+    v.check_shape("targets", targets, (n, e))
+    v.check_tensor("lengthscales", lengthscales, ndim=2)
+    v.check_shape("lengthscales", lengthscales, (e, d))
+    v.check_positive("lengthscales", lengthscales)
+    for name, t in (("signal_var", signal_var), ("noise_var", noise_var)):
+        v.check_tensor(name, t, ndim=1)
+        v.check_shape(name, t, (e,))
+        v.check_positive(name, t)
+
+
+def _check_factor_args(support, beta, lengthscales, signal_var, inv_kernel, d: int) -> None:
+    v.check_tensor("support", support, ndim=2)
+    n = support.shape[0]
+    v.check_shape("support", support, (n, d))
+    v.check_tensor("beta", beta, ndim=2)
+    e = beta.shape[0]
+    v.check_shape("beta", beta, (e, n))
+    v.check_tensor("lengthscales", lengthscales, ndim=2)
+    v.check_shape("lengthscales", lengthscales, (e, d))
+    v.check_positive("lengthscales", lengthscales)
+    v.check_tensor("signal_var", signal_var, ndim=1)
+    v.check_shape("signal_var", signal_var, (e,))
+    v.check_positive("signal_var", signal_var)
+    if inv_kernel is not None:
+        v.check_tensor("inv_kernel", inv_kernel, ndim=3)
+        v.check_shape("inv_kernel", inv_kernel, (e, n, n))
+        v.check_symmetric("inv_kernel", inv_kernel)
+
+
+def gp_moments(mean: Tensor, cov: Tensor, inputs: Tensor, targets: Tensor, lengthscales: Tensor,
+               signal_var: Tensor, noise_var: Tensor, *, model_uncertainty: bool = True,
+               solved_cross: bool = False, validate: bool = True) -> tuple[Tensor, Tensor, Tensor]:
+    """Exact moment matching of ``E`` independent SE-ARD GPs at ``x ~ N(mean, cov)`` (MATH.md section 1).
+
+    Args:
+        mean: `(..., D)` input mean.
+        cov: `(..., D, D)` input covariance (symmetric PSD, singular allowed; batch dims broadcast).
+        inputs: `(N, D)` training inputs.
+        targets: `(N, E)` training targets.
+        lengthscales: `(E, D)` lengthscales ``l``.
+        signal_var: `(E,)` signal variances ``s^2``.
+        noise_var: `(E,)` noise variances ``n^2``.
+        model_uncertainty: add the GP's own predictive variance ``s^2 - tr((K + n^2 I)^{-1} Q)``
+            (full GP); False gives the deterministic GP (an RBF network with the same mean).
+        solved_cross: return ``S^{-1} C`` (the expected Jacobian) instead of ``C``.
+        validate: check the arguments (see :mod:`spmt_rl.moments`).
+
+    Returns:
+        ``M: (..., E)`` mean, ``V: (..., E, E)`` covariance of the latent ``f(x)`` (no noise) and
+        ``C: (..., D, E) = cov[x, f(x)]`` (or ``S^{-1} C``).
+    """
+    mean, cov = v.check_gaussian(mean, cov, validate=validate)
+    if validate:
+        v.check_tensor("inputs", inputs, ndim=2)
+        if inputs.shape[1] != mean.shape[-1]:
+            raise ValueError(f"inputs must have shape (N, D) with D = mean.shape[-1] = {mean.shape[-1]}, "
+                             f"got {tuple(inputs.shape)}")
+    f = gp_factors(inputs, targets, lengthscales, signal_var, noise_var, validate=validate)
+    # everything is checked by now: the factors are well-formed by construction
+    return gp_moments_from_factors(mean, cov, f.support, f.beta, f.lengthscales, f.signal_var,
+                                   f.inv_kernel if model_uncertainty else None,
+                                   solved_cross=solved_cross, validate=False)
+
+
+def gp_moments_from_factors(mean: Tensor, cov: Tensor, support: Tensor, beta: Tensor, lengthscales: Tensor,
+                            signal_var: Tensor, inv_kernel: Tensor | None = None, *,
+                            solved_cross: bool = False, validate: bool = True
+                            ) -> tuple[Tensor, Tensor, Tensor]:
+    """GP moment matching from precomputed factors: the hot kernel (exact, sparse GPs and RBF policies).
+
+    The posterior mean is ``m_a(x) = sum_i beta_{a,i} k_a(x, X_i)`` and the latent predictive variance
+    ``s_a^2 - k_a(x)^T W_a k_a(x)`` with ``W_a = inv_kernel[a]``. The ``N x N`` work runs through a
+    custom ``torch.autograd.Function`` that keeps no ``N x N`` matrix alive for the backward pass; it
+    is differentiable (first order) with respect to every tensor argument.
+
+    Args:
+        mean: `(..., D)` input mean.
+        cov: `(..., D, D)` input covariance (symmetric PSD, singular allowed; batch dims broadcast).
+            Only its symmetric part is used.
+        support: `(N, D)` support points ``X``.
+        beta: `(E, N)` weights.
+        lengthscales: `(E, D)` lengthscales ``l``.
+        signal_var: `(E,)` signal variances ``s^2``.
+        inv_kernel: `(E, N, N)` symmetric ``W`` (exact GP: ``(K + n^2 I)^{-1}``), or None for a
+            deterministic GP (no model-uncertainty term).
+        solved_cross: return ``S^{-1} C`` (the expected Jacobian) instead of ``C``.
+        validate: check the arguments (see :mod:`spmt_rl.moments`).
+
+    Returns:
+        ``M: (..., E)``, ``V: (..., E, E)``, ``C: (..., D, E) = cov[x, f(x)]`` (or ``S^{-1} C``).
+    """
+    mean, cov = v.check_gaussian(mean, cov, validate=validate)
+    if validate:
+        _check_factor_args(support, beta, lengthscales, signal_var, inv_kernel, mean.shape[-1])
+    return _batched(_moments, mean, cov, support, beta, lengthscales, signal_var, inv_kernel,
+                    contract=contract, solved_cross=solved_cross)
+
+
+def _gp_moments_autograd(mean: Tensor, cov: Tensor, support: Tensor, beta: Tensor, lengthscales: Tensor,
+                         signal_var: Tensor, inv_kernel: Tensor | None = None, *, solved_cross: bool = False
+                         ) -> tuple[Tensor, Tensor, Tensor]:
+    """Reference: :func:`gp_moments_from_factors` with the ``N x N`` work in plain autograd (no checks).
+
+    Same formulas, same pair loop; autograd keeps every pair's ``N x N`` intermediates for the backward.
+    Used to cross-check values and gradients and as the benchmark's baseline.
+    """
+    mean, cov = v.check_gaussian(mean, cov, validate=False)
+    return _batched(_moments, mean, cov, support, beta, lengthscales, signal_var, inv_kernel,
+                    contract=contract_autograd, solved_cross=solved_cross)
+
+
+def _batched(fn, mean: Tensor, cov: Tensor, *args, contract: Contract, solved_cross: bool):
+    """Flatten the batch dims, call ``fn(m (B, D), S (B, D, D), *args)`` and restore them."""
+    batch, d = mean.shape[:-1], mean.shape[-1]
+    m = mean.reshape(-1, d)
+    s = cov.reshape(-1, d, d)
+    s = 0.5 * (s + s.mT)
+    mu, var, cs = fn(m, s, *args, contract=contract)
+    cross = cs if solved_cross else s @ cs
+    e = mu.shape[-1]
+    return mu.reshape(*batch, e), var.reshape(*batch, e, e), cross.reshape(*batch, d, e)
+
+
+def _moments(m: Tensor, s: Tensor, support: Tensor, beta: Tensor, lengthscales: Tensor, signal_var: Tensor,
+             inv_kernel: Tensor | None, *, contract: Contract) -> tuple[Tensor, Tensor, Tensor]:
+    """Core: ``m (B, D)``, ``s (B, D, D)`` -> ``M (B, E)``, ``V (B, E, E)``, ``S^{-1}C (B, D, E)``."""
+    nu = support[None] - m[:, None, :]  # (B, N, D)
+    log_sv = torch.log(signal_var)
+    mu, cs = _mean_terms(nu, s, beta, 1.0 / lengthscales, log_sv)
+    e = beta.shape[0]
+    pairs = upper_pairs(e)
+    alpha, gamma, P, R = _pair_factors(nu, s, lengthscales.square().reciprocal(), log_sv, pairs)
+    out1, out2 = contract(alpha, gamma, P, R, beta, inv_kernel, pairs, symmetric_diagonal=True)
+    pair_of = torch.tensor([[pairs.index((min(a, b), max(a, b))) for b in range(e)] for a in range(e)],
+                           device=m.device)
+    var = out1[:, pair_of] - mu[:, :, None] * mu[:, None, :]
+    if inv_kernel is not None:
+        var = var + torch.diag_embed(signal_var - out2)
+    return mu, var, cs
+
+
+def _mean_terms(nu: Tensor, s: Tensor, beta: Tensor, inv_l: Tensor, log_sv: Tensor) -> tuple[Tensor, Tensor]:
+    """Mean ``(B, E)`` and solved cross-covariance ``S^{-1} C`` ``(B, D, E)``.
+
+    ``q_ai = s_a^2 |B_a|^{-1/2} exp(-1/2 |L^{-1} nut_ai|^2)`` with
+    ``B_a = L L^T = I + L_a^{-1/2} S L_a^{-1/2}`` and ``nut_ai = L_a^{-1/2} nu_i``;
+    ``S^{-1} C_a = L_a^{-1/2} B_a^{-1} sum_i beta_ai q_ai nut_ai``.
+    """
+    d = s.shape[-1]
+    eye = torch.eye(d, dtype=s.dtype, device=s.device)
+    chol = torch.linalg.cholesky(eye + s[:, None] * (inv_l[:, :, None] * inv_l[:, None, :]))  # (B, E, D, D)
+    nut = nu[:, None] * inv_l[None, :, None, :]  # (B, E, N, D)
+    w = torch.linalg.solve_triangular(chol, nut.mT, upper=False)  # (B, E, D, N)
+    half_logdet = torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)  # (B, E)
+    bq = beta * torch.exp(log_sv[:, None] - half_logdet[..., None] - 0.5 * w.square().sum(-2))  # (B, E, N)
+    t = (bq[..., None, :] @ nut)[..., 0, :]  # (B, E, D)
+    cs = torch.cholesky_solve(t[..., None], chol)[..., 0] * inv_l  # (B, E, D)
+    return bq.sum(-1), cs.mT
+
+
+def _pair_factors(nu: Tensor, s: Tensor, inv_l2: Tensor, log_sv: Tensor, pairs: Pairs
+                  ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Factors with ``log Q_k[i, j] = alpha_k[i] + gamma_k[j] + P_k[i] . R_k[j]`` for ``pairs[k] = (a, b)``.
+
+    ``log Q_ab,ij = log k_a(X_i, m) + log k_b(X_j, m) - 1/2 log|T| + 1/2 z^T G z`` with
+    ``z = u_ai + u_bj``, ``u_a = L_a^{-1} nu``, ``G = R^{-1} S = P^{-1} T^{-1} (P S P) P^{-1}``, so that
+    ``alpha_i = log k_a(X_i, m) - 1/2 log|T| + 1/2 u_ai^T G u_ai``, ``gamma_j`` likewise for ``b``
+    (without the determinant), ``P_i = G u_ai`` and ``R_j = u_bj``.
+
+    Returns:
+        ``alpha, gamma: (B, K, N)`` and ``P, R: (B, K, N, D)``.
+    """
+    ia = torch.tensor([a for a, _ in pairs], device=s.device)
+    ib = torch.tensor([b for _, b in pairs], device=s.device)
+    d = s.shape[-1]
+    eye = torch.eye(d, dtype=s.dtype, device=s.device)
+    pd = torch.sqrt(inv_l2[ia] + inv_l2[ib])  # (K, D)
+    pp = pd[:, :, None] * pd[:, None, :]  # (K, D, D)
+    psp = s[:, None] * pp  # (B, K, D, D)
+    chol = torch.linalg.cholesky(eye + psp)
+    logdet = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)  # (B, K)
+    gt = torch.cholesky_solve(psp, chol)  # T^{-1} P S P
+    g = 0.5 * (gt + gt.mT) / pp  # (B, K, D, D)
+    u = nu[:, None] * inv_l2[None, :, None, :]  # (B, E, N, D)
+    logk = log_sv[:, None] - 0.5 * (nu[:, None] * u).sum(-1)  # (B, E, N)
+    ua, ub = u[:, ia], u[:, ib]
+    uag = ua @ g
+    alpha = logk[:, ia] + 0.5 * (uag * ua).sum(-1) - 0.5 * logdet[..., None]
+    gamma = logk[:, ib] + 0.5 * ((ub @ g) * ub).sum(-1)
+    return alpha, gamma, uag, ub

@@ -1,0 +1,248 @@
+"""The cheap Gaussian transforms: sine squash, sin/cos augmentation, saturating cost, affine map, and the
+state-target joint of the multiple-target policy input (MATH.md sections 2-6).
+
+Each returns ``(M, V, C)`` with ``C = cov[x, y]``, or with ``solved_cross=True`` the solved cross
+``S^{-1} C``, which every transform computes analytically as the expected Jacobian ``E[dy/dx]^T``
+(Stein's lemma), so it exists for singular ``S`` (see :mod:`spmt_rl.moments.joining`). Gradients come
+from autograd. Where a covariance is a difference of nearly equal second moments (sines, cost
+variance) it is written with ``expm1`` so that ``cov = 0`` gives exactly zero.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from spmt_rl.moments import _validate as v
+
+__all__ = ["affine_moments", "saturating_cost", "sin_moments", "state_target_joint", "trig_moments"]
+
+Index = Sequence[int] | Tensor
+
+
+def _finish(cov: Tensor, cs: Tensor, solved_cross: bool) -> Tensor:
+    return cs if solved_cross else cov @ cs
+
+
+def _scale(scale: float | Tensor | None, k: int, repeat: int, like: Tensor, validate: bool) -> Tensor | None:
+    """``scale`` as a vector over the ``repeat * k`` outputs (None stays None).
+
+    Accepts a scalar, one factor per input index ``(k,)`` (repeated ``repeat`` times each) or, when
+    ``repeat > 1``, one factor per output ``(repeat * k,)``.
+    """
+    if scale is None:
+        return None
+    if not isinstance(scale, Tensor):
+        scale = torch.as_tensor(scale, dtype=like.dtype, device=like.device)
+    sizes = (k, repeat * k) if repeat > 1 else (k,)
+    if validate:
+        v.check_tensor("scale", scale)
+    if scale.dim() > 1 or (scale.dim() == 1 and scale.shape[0] not in sizes):
+        raise ValueError(f"scale must be a scalar or have shape {' or '.join(f'({n},)' for n in sizes)}, "
+                         f"got {tuple(scale.shape)}")
+    if scale.dim() == 0:
+        return scale.expand(repeat * k)
+    return scale.repeat_interleave(repeat) if scale.shape[0] == k else scale
+
+
+def _angle_stats(mean: Tensor, cov: Tensor, idx: Tensor):
+    """Building blocks for the moments of ``sin``/``cos`` of ``x[idx]``.
+
+    Returns ``mi (..., K)`` means, ``e = exp(-S_ii / 2) (..., K)``, ``half_e0 = e_i e_j / 2``,
+    ``ep = expm1(S_ij)``, ``em = expm1(-S_ij)``, ``dm = m_i - m_j`` and ``sm = m_i + m_j``
+    (all ``(..., K, K)``).
+    """
+    mi = mean[..., idx]
+    sii = cov[..., idx, :][..., idx]
+    e = torch.exp(-0.5 * torch.diagonal(sii, dim1=-2, dim2=-1))
+    half_e0 = 0.5 * e[..., :, None] * e[..., None, :]
+    dm = mi[..., :, None] - mi[..., None, :]
+    sm = mi[..., :, None] + mi[..., None, :]
+    return mi, e, half_e0, torch.expm1(sii), torch.expm1(-sii), dm, sm
+
+
+def _selector(idx: Tensor, d: int, like: Tensor) -> Tensor:
+    """One-hot ``(D, K)`` matrix with ``1`` at ``(idx[k], k)``."""
+    return torch.nn.functional.one_hot(idx, d).to(like).mT
+
+
+def sin_moments(mean: Tensor, cov: Tensor, idx: Index, scale: float | Tensor = 1.0, *,
+                solved_cross: bool = False, validate: bool = True) -> tuple[Tensor, Tensor, Tensor]:
+    """Moments of ``y_k = scale_k * sin(x[idx_k])`` for ``x ~ N(mean, cov)`` (MATH.md section 2).
+
+    Args:
+        mean: `(..., D)` input mean.
+        cov: `(..., D, D)` input covariance.
+        idx: `K` indices into the ``D`` input dimensions.
+        scale: scalar or `(K,)` amplitudes (``u_max``).
+        solved_cross: return ``S^{-1} C`` (the expected Jacobian) instead of ``C``.
+        validate: check the arguments.
+
+    Returns:
+        ``M: (..., K)``, ``V: (..., K, K)``, ``C: (..., D, K) = cov[x, y]`` (or ``S^{-1} C``).
+    """
+    mean, cov = v.check_gaussian(mean, cov, validate=validate)
+    d = mean.shape[-1]
+    idx = v.check_index("idx", idx, d, mean.device)
+    sc = _scale(scale, idx.numel(), 1, mean, validate)
+    mi, e, half_e0, ep, em, dm, sm = _angle_stats(mean, cov, idx)
+    mu = sc * e * torch.sin(mi)
+    var = (sc[:, None] * sc[None, :]) * half_e0 * (ep * torch.cos(dm) - em * torch.cos(sm))
+    cs = _selector(idx, d, mean) * (sc * e * torch.cos(mi))[..., None, :]
+    return mu, var, _finish(cov, cs, solved_cross)
+
+
+def trig_moments(mean: Tensor, cov: Tensor, idx: Index, scale: float | Tensor | None = None, *,
+                 solved_cross: bool = False, validate: bool = True) -> tuple[Tensor, Tensor, Tensor]:
+    """Moments of ``y = [sin x_i1, cos x_i1, sin x_i2, cos x_i2, ...]`` for ``x ~ N(mean, cov)`` (section 3).
+
+    Args:
+        mean: `(..., D)` input mean.
+        cov: `(..., D, D)` input covariance.
+        idx: `K` indices of the angles among the ``D`` input dimensions.
+        scale: None, a scalar, `(K,)` (one factor per angle, for its sin and cos) or `(2K,)` (per output).
+        solved_cross: return ``S^{-1} C`` (the expected Jacobian) instead of ``C``.
+        validate: check the arguments.
+
+    Returns:
+        ``M: (..., 2K)``, ``V: (..., 2K, 2K)`` (full joint covariance),
+        ``C: (..., D, 2K) = cov[x, y]`` (or ``S^{-1} C``).
+    """
+    mean, cov = v.check_gaussian(mean, cov, validate=validate)
+    d = mean.shape[-1]
+    idx = v.check_index("idx", idx, d, mean.device)
+    k = idx.numel()
+    sc = _scale(scale, k, 2, mean, validate)
+    mi, e, half_e0, ep, em, dm, sm = _angle_stats(mean, cov, idx)
+    v_ss = half_e0 * (ep * torch.cos(dm) - em * torch.cos(sm))
+    v_cc = half_e0 * (ep * torch.cos(dm) + em * torch.cos(sm))
+    v_sc = half_e0 * (em * torch.sin(sm) + ep * torch.sin(dm))  # cov[sin x_i, cos x_j]
+    v_cs = half_e0 * (em * torch.sin(sm) - ep * torch.sin(dm))  # cov[cos x_i, sin x_j]
+    # blocks[..., i, j, u, v] = cov[out(i, u), out(j, v)], u, v = 0 (sin) / 1 (cos)
+    blocks = torch.stack([torch.stack([v_ss, v_sc], -1), torch.stack([v_cs, v_cc], -1)], -2)
+    batch = mean.shape[:-1]
+    var = blocks.transpose(-3, -2).reshape(*batch, 2 * k, 2 * k)
+    mu = torch.stack([e * torch.sin(mi), e * torch.cos(mi)], -1).reshape(*batch, 2 * k)
+    jac = torch.stack([e * torch.cos(mi), -e * torch.sin(mi)], -1).reshape(*batch, 2 * k)
+    cs = _selector(idx.repeat_interleave(2), d, mean) * jac[..., None, :]
+    if sc is not None:
+        mu, var, cs = sc * mu, (sc[:, None] * sc[None, :]) * var, sc * cs
+    return mu, var, _finish(cov, cs, solved_cross)
+
+
+def saturating_cost(mean: Tensor, cov: Tensor, target: Tensor, weight: Tensor, *, solved_cross: bool = False,
+                    validate: bool = True) -> tuple[Tensor, Tensor, Tensor]:
+    """Moments of the saturating cost ``c = 1 - exp(-1/2 (x - z)^T W (x - z))``, ``x ~ N(mean, cov)`` (§4).
+
+    Uses LU solves with ``I + S W`` (its eigenvalues are ``>= 1`` for PSD ``S``, ``W``), so singular
+    ``S`` and rank-deficient ``W`` are fine.
+
+    Args:
+        mean: `(..., D)` state mean.
+        cov: `(..., D, D)` state covariance.
+        target: `(..., D)` cost centre ``z`` (broadcastable against ``mean``).
+        weight: `(D, D)` symmetric PSD ``W`` (any ``1 / width^2`` factor included; may be singular).
+        solved_cross: return ``S^{-1} cov[x, c]`` (``= E[dc/dx]``) instead of ``cov[x, c]``.
+        validate: check the arguments.
+
+    Returns:
+        ``expected_cost: (...)``, ``variance: (...)`` and ``cross: (..., D) = cov[x, c]`` (or solved).
+    """
+    if validate:
+        v.check_tensor("target", target, min_ndim=1)
+        v.check_tensor("weight", weight, min_ndim=2)
+    mean, cov = v.check_gaussian(mean, cov, validate=validate)
+    d = mean.shape[-1]
+    if target.shape[-1] != d:
+        raise ValueError(f"target must have shape (..., {d}) for D = mean.shape[-1]; "
+                         f"got {tuple(target.shape)}")
+    if tuple(weight.shape[-2:]) != (d, d):
+        raise ValueError(f"weight must have shape ({d}, {d}) for D = mean.shape[-1]; "
+                         f"got {tuple(weight.shape)}")
+    if validate:
+        v.check_psd("weight", weight)
+    delta = (mean - target)[..., None]  # (..., D, 1)
+    eye = torch.eye(d, dtype=mean.dtype, device=mean.device)
+    sw = cov @ weight
+
+    def log_moment(c: float) -> tuple[Tensor, Tensor]:
+        """``log E[exp(-c/2 (x - z)^T W (x - z))]`` and ``W (I + c S W)^{-1} delta``."""
+        a = eye + c * sw
+        wy = weight @ torch.linalg.solve(a, delta)
+        return -0.5 * torch.linalg.slogdet(a)[1] - 0.5 * c * (delta * wy).sum((-2, -1)), wy[..., 0]
+
+    log_g1, wy1 = log_moment(1.0)
+    log_g2, _ = log_moment(2.0)
+    g1 = torch.exp(log_g1)
+    variance = torch.exp(2 * log_g1) * torch.expm1(log_g2 - 2 * log_g1)
+    cs = g1[..., None] * wy1
+    cross = cs if solved_cross else (cov @ cs[..., None])[..., 0]
+    return 1 - g1, variance, cross
+
+
+def affine_moments(mean: Tensor, cov: Tensor, A: Tensor, b: Tensor, *, solved_cross: bool = False,
+                   validate: bool = True) -> tuple[Tensor, Tensor, Tensor]:
+    """Moments of ``y = A x + b`` (section 5): ``M = A m + b``, ``V = A S A^T``, ``C = S A^T``.
+
+    Args:
+        mean: `(..., D)` input mean.
+        cov: `(..., D, D)` input covariance.
+        A: `(E, D)` or batched `(..., E, D)` matrix.
+        b: `(E,)` or batched `(..., E)` offset.
+        solved_cross: return ``S^{-1} C = A^T`` instead of ``C``.
+        validate: check the arguments.
+
+    Returns:
+        ``M: (..., E)``, ``V: (..., E, E)``, ``C: (..., D, E)`` (or ``A^T`` broadcast).
+    """
+    if validate:
+        v.check_tensor("A", A, min_ndim=2)
+        v.check_tensor("b", b, min_ndim=1)
+    mean, cov = v.check_gaussian(mean, cov, validate=validate)
+    if A.shape[-1] != mean.shape[-1]:
+        raise ValueError(f"A must have shape (..., E, {mean.shape[-1]}) for D = mean.shape[-1]; "
+                         f"got {tuple(A.shape)}")
+    if b.shape[-1] != A.shape[-2]:
+        raise ValueError(f"b must have shape (..., {A.shape[-2]}) for E = A.shape[-2]; got {tuple(b.shape)}")
+    mu = (A @ mean[..., None])[..., 0] + b
+    sa = cov @ A.mT  # (..., D, E)
+    var = A @ sa
+    var = 0.5 * (var + var.mT)
+    cross = A.mT.expand(*mu.shape[:-1], *A.mT.shape[-2:]) if solved_cross else sa
+    return mu, var, cross
+
+
+def state_target_joint(mean: Tensor, cov: Tensor, target_mean: Tensor, target_cov: Tensor, *,
+                       solved_cross: bool = False, validate: bool = True) -> tuple[Tensor, Tensor, Tensor]:
+    """The policy input ``y = [x; tau - x]`` (Eq. 11, section 6) for independent ``x``, ``tau``.
+
+    ``x ~ N(m, S)`` is the state and ``tau ~ N(xi, Xi)`` the target, both in state space.
+
+    Args:
+        mean: `(..., D)` state mean ``m``.
+        cov: `(..., D, D)` state covariance ``S``.
+        target_mean: `(..., D)` target mean ``xi`` (in state space; broadcastable).
+        target_cov: `(..., D, D)` target covariance ``Xi`` (zero allowed; broadcastable).
+        solved_cross: return ``S^{-1} C = [I, -I]`` instead of ``C``.
+        validate: check the arguments.
+
+    Returns:
+        ``M = [m; xi - m]: (..., 2D)``, ``V = [[S, -S], [-S, S + Xi]]: (..., 2D, 2D)`` and
+        ``C = cov[x, y] = [S, -S]: (..., D, 2D)`` (or ``[I, -I]``).
+    """
+    mean, cov = v.check_gaussian(mean, cov, validate=validate)
+    target_mean, target_cov = v.check_gaussian(target_mean, target_cov, "target_mean", "target_cov", validate)
+    if target_mean.shape[-1] != mean.shape[-1]:
+        raise ValueError(f"target_mean must have D = mean.shape[-1] = {mean.shape[-1]} entries, "
+                         f"got shape {tuple(target_mean.shape)}")
+    batch = torch.broadcast_shapes(mean.shape[:-1], target_mean.shape[:-1])
+    d = mean.shape[-1]
+    mean, cov = mean.expand(*batch, d), cov.expand(*batch, d, d)
+    mu = torch.cat([mean, target_mean - mean], -1)
+    var = torch.cat([torch.cat([cov, -cov], -1), torch.cat([-cov, cov + target_cov], -1)], -2)
+    if solved_cross:
+        eye = torch.eye(d, dtype=mean.dtype, device=mean.device)
+        return mu, var, torch.cat([eye, -eye], -1).expand(*batch, d, 2 * d)
+    return mu, var, torch.cat([cov, -cov], -1)
