@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 PIP := $(VENV)/bin/pip
 STAMP := $(VENV)/.installed
 
-.PHONY: install test test-slow lint bench clean
+.PHONY: install test test-slow lint bench train tensorboard clean
 
 install: $(STAMP)
 
@@ -28,6 +28,13 @@ lint: install
 
 bench: install
 	$(PY) benchmarks/bench_moments.py
+
+# Experiment 1 of the paper (five targets, Xi = diag(0.1^2, 0, 0, 0)); resumes if interrupted.
+train: install
+	$(VENV)/bin/spmt-rl train --preset cartpole-exp1 --run-dir runs/cartpole-exp1-seed0
+
+tensorboard: install
+	$(VENV)/bin/tensorboard --logdir runs
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

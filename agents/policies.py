@@ -1,0 +1,187 @@
+"""Target-conditioned policies: ``u = u_max * sin(pi(p; theta))`` on the policy input ``p``.
+
+The policy input is built from the state ``x`` and the target ``tau`` (both in state space, Eq. 11)
+by :class:`PolicyFeatures`: the non-angle dimensions of ``x``, ``[sin, cos]`` of its angles, then the
+same for ``tau - x``. For the cart-pole that is
+``(x, x_dot, theta_dot, sin t, cos t, dx, dx_dot, dtheta_dot, sin dt, cos dt)`` with ``d. = tau. - x.``.
+
+Each policy gives its pre-squash output's moments for a Gaussian input (the ``(M, V, S^{-1}C)``
+contract of :mod:`spmt_rl.moments`), and its deterministic value for real rollouts; the squash is
+applied by the caller (:func:`squash_moments`, :meth:`Policy.act`), so both paths share it.
+"""
+
+from __future__ import annotations
+
+import torch
+from gpytorch.constraints import Positive
+from torch import Tensor, nn
+
+from spmt_rl.moments import gp_moments_from_factors, sin_moments
+from spmt_rl.spec import GoalEnvSpec
+
+__all__ = ["AffinePolicy", "Policy", "PolicyFeatures", "RBFPolicy", "make_policy"]
+
+_DT = torch.float64
+
+
+class PolicyFeatures:
+    """The layout of the policy input for an environment (named, from its :class:`GoalEnvSpec`).
+
+    Attributes:
+        names: names of the ``P`` policy-input dimensions.
+        angle_dims: indices of the angles in the state.
+        plain_dims: indices of the non-angle state dimensions.
+    """
+
+    def __init__(self, spec: GoalEnvSpec):
+        self.spec = spec
+        self.angle_dims = tuple(spec.angle_dims)
+        self.plain_dims = tuple(spec.non_angle_dims)
+        part = [spec.state_names[i] for i in self.plain_dims]
+        part += [f"{f}({spec.state_names[i]})" for i in self.angle_dims for f in ("sin", "cos")]
+        self.names = tuple(part) + tuple(f"d_{n}" for n in part)
+
+    @property
+    def dim(self) -> int:
+        return len(self.names)
+
+    def _half(self, z: Tensor) -> Tensor:
+        ang = z[..., list(self.angle_dims)]
+        trig = torch.stack([torch.sin(ang), torch.cos(ang)], -1).flatten(-2)
+        return torch.cat([z[..., list(self.plain_dims)], trig], -1)
+
+    def __call__(self, state: Tensor, target_state: Tensor) -> Tensor:
+        """Policy inputs `(..., P)` from states `(..., D)` and state-space targets `(..., D)`."""
+        return torch.cat([self._half(state), self._half(target_state - state)], -1)
+
+
+class Policy(nn.Module):
+    """Base class: a map from the policy input `(..., P)` to pre-squash controls `(..., F)`."""
+
+    def __init__(self, features: PolicyFeatures):
+        super().__init__()
+        self.features = features
+        spec = features.spec
+        self.register_buffer("u_max", torch.tensor(spec.action_bound, dtype=_DT))
+        self.input_dim, self.output_dim = features.dim, spec.action_dim
+
+    def pre_squash(self, p: Tensor) -> Tensor:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def pre_squash_moments(self, mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(M, V, S^{-1}C)`` of the pre-squash output at ``p ~ N(mean (..., P), cov (..., P, P))``."""
+        raise NotImplementedError  # pragma: no cover - abstract
+
+    def act(self, state: Tensor, target_state: Tensor) -> Tensor:
+        """Deterministic controls `(..., F)` in ``[-u_max, u_max]`` for states and targets `(..., D)`."""
+        return self.u_max * torch.sin(self.pre_squash(self.features(state, target_state)))
+
+
+def squash_moments(mean: Tensor, cov: Tensor, u_max: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``u = u_max * sin(v)`` for ``v ~ N(mean (..., F), cov)``: ``(M, V, S^{-1}C)`` (MATH section 2)."""
+    return sin_moments(mean, cov, list(range(mean.shape[-1])), u_max, solved_cross=True, validate=False)
+
+
+class AffinePolicy(Policy):
+    """``v = A p + b`` (paper section 5.2); ``A: (F, P)``, ``b: (F,)``, both initialised to ``init_scale * N(0, 1)``."""
+
+    def __init__(self, features: PolicyFeatures, *, init_scale: float = 0.0, generator=None):
+        super().__init__(features)
+        F, P = self.output_dim, self.input_dim
+        self.A = nn.Parameter(init_scale * torch.randn(F, P, generator=generator, dtype=_DT))
+        self.b = nn.Parameter(init_scale * torch.randn(F, generator=generator, dtype=_DT))
+
+    def pre_squash(self, p: Tensor) -> Tensor:
+        return p @ self.A.T + self.b
+
+    def pre_squash_moments(self, mean, cov):
+        mu = mean @ self.A.T + self.b
+        sa = cov @ self.A.T
+        var = self.A @ sa
+        return mu, 0.5 * (var + var.mT), self.A.T.expand(*mu.shape[:-1], *self.A.T.shape)
+
+
+class RBFPolicy(Policy):
+    """RBF network: the mean of a deterministic GP (MATH section 5), PILCO's ``conGP``.
+
+    ``v_f(p) = sum_k beta_fk exp(-1/2 |(p - c_k) / l|^2)`` with ``beta_f = (K + n^2 I)^{-1} y_f``, where
+    the centres ``c: (K, P)``, pseudo-targets ``y: (K, F)`` and the shared lengthscales ``l: (P,)`` are
+    the parameters; signal variance 1 and ``n^2 = 1e-4`` (``n = 0.01``) as in PILCO. The lengthscales
+    are constrained positive the GPyTorch way (``raw_lengthscale`` + ``Positive()`` + property).
+    """
+
+    def __init__(
+        self,
+        features: PolicyFeatures,
+        centres: Tensor,
+        *,
+        lengthscale: Tensor | None = None,
+        target_scale: float = 0.1,
+        generator=None,
+    ):
+        super().__init__(features)
+        centres = torch.as_tensor(centres, dtype=_DT)
+        if centres.ndim != 2 or centres.shape[1] != self.input_dim:
+            raise ValueError(f"centres must be (K, {self.input_dim}), got {tuple(centres.shape)}")
+        K = centres.shape[0]
+        self.centres = nn.Parameter(centres.clone())
+        self.targets = nn.Parameter(
+            target_scale * torch.randn(K, self.output_dim, generator=generator, dtype=_DT)
+        )
+        self.lengthscale_constraint = Positive()
+        ell = (
+            torch.ones(self.input_dim, dtype=_DT)
+            if lengthscale is None
+            else torch.as_tensor(lengthscale, dtype=_DT)
+        )
+        self.raw_lengthscale = nn.Parameter(self.lengthscale_constraint.inverse_transform(ell.clone()))
+        self.noise_var = 1e-4
+
+    @property
+    def lengthscale(self) -> Tensor:
+        """`(P,)` lengthscales, shared by all outputs."""
+        return self.lengthscale_constraint.transform(self.raw_lengthscale)
+
+    @property
+    def num_basis(self) -> int:
+        return self.centres.shape[0]
+
+    def _beta(self, ell: Tensor) -> Tensor:
+        c = self.centres / ell
+        d2 = (c[:, None] - c[None]).square().sum(-1)
+        K = torch.exp(-0.5 * d2) + self.noise_var * torch.eye(self.num_basis, dtype=_DT)
+        L = torch.linalg.cholesky(K)
+        return torch.cholesky_solve(self.targets, L).T  # (F, K)
+
+    def pre_squash(self, p: Tensor) -> Tensor:
+        ell = self.lengthscale
+        beta = self._beta(ell)
+        d2 = ((p[..., None, :] - self.centres) / ell).square().sum(-1)  # (..., K)
+        return torch.exp(-0.5 * d2) @ beta.T
+
+    def pre_squash_moments(self, mean, cov):
+        ell = self.lengthscale
+        F = self.output_dim
+        return gp_moments_from_factors(
+            mean, cov, self.centres, self._beta(ell), ell.expand(F, -1), torch.ones(F, dtype=_DT), None,
+            solved_cross=True, validate=False,
+        )  # fmt: skip
+
+
+def make_policy(
+    kind: str, features: PolicyFeatures, *, num_basis: int = 100, centre_samples: Tensor | None = None,
+    generator: torch.Generator | None = None,
+) -> Policy:  # fmt: skip
+    """A policy by name: ``"rbf"`` (``num_basis`` centres from ``centre_samples (>= K, P)``) or ``"affine"``."""
+    if kind == "affine":
+        return AffinePolicy(features, generator=generator)
+    if kind == "rbf":
+        if centre_samples is None or centre_samples.shape[0] < num_basis:
+            raise ValueError(f"the RBF policy needs at least num_basis = {num_basis} centre samples")
+        idx = torch.randperm(centre_samples.shape[0], generator=generator)[:num_basis]
+        names = features.names
+        ell = torch.tensor(
+            [0.7 if n.startswith(("sin(", "cos(", "d_sin(", "d_cos(")) else 1.0 for n in names]
+        )
+        return RBFPolicy(features, centre_samples[idx], lengthscale=ell.to(_DT), generator=generator)
+    raise ValueError(f"unknown policy {kind!r}; choose 'rbf' or 'affine'")
