@@ -90,8 +90,9 @@ def evaluate(run_dir: Path, rollouts: int = 10, seed: int = 12345) -> dict:
     agent = SPMTPILCO.load(ckpt, env, progress=False)
     results = {}
     rng = np.random.default_rng(seed)
+    last = max(1, int(round(2.0 / agent.spec.dt)))  # the last 2 s
     for tau in agent.training_targets:
-        costs = []
+        costs, tail = [], []
         for _ in range(rollouts):
             obs, _ = env.reset(seed=int(rng.integers(2**31 - 1)), options={"target": float(tau[0])})
             c = []
@@ -102,10 +103,12 @@ def evaluate(run_dir: Path, rollouts: int = 10, seed: int = 12345) -> dict:
                 if term or trunc:
                     break
             costs.append(np.mean(c))
-        costs = np.array(costs)
+            tail.append(np.mean(c[-last:]))
+        costs, tail = np.array(costs), np.array(tail)
         results[f"{tau[0]:+.2f}"] = {
             "mean_cost_per_step": float(costs.mean()),
             "stderr95": float(1.96 * costs.std(ddof=1) / np.sqrt(len(costs))) if len(costs) > 1 else None,
+            "mean_cost_per_step_last_2s": float(tail.mean()),
         }
     out = {"run_dir": str(run_dir), "rollouts_per_target": rollouts, "targets": results}
     (run_dir / "evaluation.json").write_text(json.dumps(out, indent=2))
@@ -135,7 +138,10 @@ def main(argv: list[str] | None = None) -> int:
     else:
         out = evaluate(args.run_dir, args.rollouts)
         for tau, r in out["targets"].items():
-            log.info("target %s: mean cost per step %.4f ± %s", tau, r["mean_cost_per_step"], r["stderr95"])
+            log.info(
+                "target %s: mean cost per step %.4f ± %s (95%%), last 2 s %.4f",
+                tau, r["mean_cost_per_step"], r["stderr95"], r["mean_cost_per_step_last_2s"],
+            )  # fmt: skip
     return 0
 
 
