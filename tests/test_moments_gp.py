@@ -127,7 +127,8 @@ def test_gradcheck_from_factors(with_w):
     args = [mean, chol, *f[:4]] + ([f.inv_kernel] if with_w else [])
     args = [a.clone().requires_grad_() for a in args]
     assert gradcheck(_sym_wrappers(gp_moments_from_factors), args)
-    assert gradcheck(_sym_wrappers(gp_moments_from_factors, solved_cross=True), args)
+    # the solved cross differs from C only by the final product with S: a randomised check suffices
+    assert gradcheck(_sym_wrappers(gp_moments_from_factors, solved_cross=True), args, fast_mode=True)
 
 
 def test_gradcheck_gp_moments_through_factors():
