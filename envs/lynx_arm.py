@@ -146,7 +146,9 @@ class SPMTLynxArmEnv(gym.Env):
     of reach otherwise) at a position drawn from ``N(start_position, b^2 / 7.81 I)`` (95 % within a
     sphere of radius ``b``, as in the paper; redrawn if out of reach), realised by inverse
     kinematics; servo calibration errors are drawn per episode. ``k`` is ``options["n_blocks"]``
-    (1..``max_blocks``) or drawn uniformly from that range.
+    (1..``max_blocks``), or the tower whose goal is ``options["target"]`` (a 3-D goal position, the
+    learners' convention shared with the cart-pole; anything but a tower goal raises ``ValueError``),
+    or drawn uniformly from that range.
 
     ## Episode end
 
@@ -549,16 +551,33 @@ class SPMTLynxArmEnv(gym.Env):
             info["rest_position"] = self._rest_position.copy()
         return info
 
+    def _n_blocks_for_target(self, target) -> int:
+        """The tower height whose goal is ``target`` `(3,)` (``ValueError`` if it is no tower's goal)."""
+        t = self.goal_spec.check_target(target)
+        k = int(round(t[2] / B - 0.5))
+        goal = np.array([*self.tower_position, (k + 0.5) * B])
+        if not 1 <= k <= self.max_blocks or np.abs(t - goal).max() > 1e-6:
+            goals = [round((j + 0.5) * B, 4) for j in range(1, self.max_blocks + 1)]
+            raise ValueError(
+                f"target {t.tolist()} is not a tower goal: (x, y) = {list(self.tower_position)}, z in {goals}"
+            )
+        return k
+
     # ------------------------------------------------------------------ Gymnasium API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if self._client is None:
             raise RuntimeError("the environment is closed")
         super().reset(seed=seed)
         options = {} if options is None else dict(options)
-        unknown = set(options) - {"n_blocks"}
+        unknown = set(options) - {"n_blocks", "target"}
         if unknown:
-            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; known: ['n_blocks']")
+            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; known: ['n_blocks', 'target']")
         k = options.get("n_blocks")
+        if options.get("target") is not None:  # the learners' convention: a goal position selects the tower
+            k_t = self._n_blocks_for_target(options["target"])
+            if k is not None and k != k_t:
+                raise ValueError(f"target {options['target']} is the goal of n_blocks={k_t}, not {k}")
+            k = k_t
         if k is None:
             k = int(self.np_random.integers(1, self.max_blocks + 1))
         elif isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= self.max_blocks:

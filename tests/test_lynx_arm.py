@@ -256,3 +256,18 @@ def test_start_distribution_matches_spec():
     assert np.all(np.abs(starts.mean(0) - e.goal_spec.start_mean) < 3 * sigma / np.sqrt(len(starts)))
     std = starts.std(0, ddof=1)
     assert np.all(std > 0.5 * sigma) and np.all(std < 1.6 * sigma)
+
+
+def test_reset_target_option_selects_the_tower():
+    env = gym.make("SPMTLynxArm-v0").unwrapped
+    try:
+        b = 0.043
+        obs, info = env.reset(seed=0, options={"target": [0.15, -0.06, 3.5 * b]})
+        assert info["n_blocks"] == 3
+        np.testing.assert_allclose(obs["desired_goal"], [0.15, -0.06, 3.5 * b])
+        with pytest.raises(ValueError, match="not a tower goal"):
+            env.reset(options={"target": [0.15, -0.06, 3.2 * b]})
+        with pytest.raises(ValueError, match="n_blocks=3, not 2"):
+            env.reset(options={"target": [0.15, -0.06, 3.5 * b], "n_blocks": 2})
+    finally:
+        env.close()
