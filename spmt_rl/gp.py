@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import gpytorch
 import torch
 from gpytorch.constraints import GreaterThan
-from linear_operator.utils.errors import NotPSDError
+from linear_operator.utils.errors import NanError, NotPSDError
 
 from spmt_rl.moments import GPFactors
 
@@ -310,7 +310,7 @@ class GPModel:
             opt.zero_grad()
             try:
                 loss = self._nll() + self.penalty() / n
-            except NotPSDError as e:
+            except (NotPSDError, NanError) as e:  # e.g. a line-search trial step with extreme hyperparameters
                 failure.append(f"Cholesky failed ({e})")
                 raise _StopFit from e
             if not torch.isfinite(loss):

@@ -227,3 +227,25 @@ def test_robust_cholesky_jitters_with_a_warning_and_raises_when_hopeless():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         robust_cholesky(torch.eye(3, dtype=DT))  # no warning when not needed
+
+
+def test_fit_survives_a_nan_kernel_matrix(monkeypatch):
+    """A line-search step to extreme hyperparameters can make GPyTorch's Cholesky see NaN."""
+    from linear_operator.utils.errors import NanError
+
+    X, Y = smooth_data(40, 14)
+    model = GPModel(2, 2)
+    model.set_data(X, Y)
+    calls = {"n": 0}
+    original = GPModel._nll
+
+    def flaky(self):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise NanError("cholesky_cpu: NaN")
+        return original(self)
+
+    monkeypatch.setattr(GPModel, "_nll", flaky)
+    with pytest.warns(RuntimeWarning, match="Cholesky failed"):
+        result = model.fit()
+    assert math.isfinite(result.nll) and torch.isfinite(model.lengthscales).all()
