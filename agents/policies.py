@@ -16,7 +16,7 @@ import torch
 from gpytorch.constraints import Positive
 from torch import Tensor, nn
 
-from spmt_rl.moments import gp_moments_from_factors, sin_moments
+from spmt_rl.moments import affine_moments, gp_moments_from_factors, sin_moments
 from spmt_rl.spec import GoalEnvSpec
 
 __all__ = ["AffinePolicy", "Policy", "PolicyFeatures", "RBFPolicy", "make_policy"]
@@ -95,10 +95,7 @@ class AffinePolicy(Policy):
         return p @ self.A.T + self.b
 
     def pre_squash_moments(self, mean, cov):
-        mu = mean @ self.A.T + self.b
-        sa = cov @ self.A.T
-        var = self.A @ sa
-        return mu, 0.5 * (var + var.mT), self.A.T.expand(*mu.shape[:-1], *self.A.T.shape)
+        return affine_moments(mean, cov, self.A, self.b, solved_cross=True, validate=False)
 
 
 class RBFPolicy(Policy):

@@ -40,6 +40,7 @@ from gpytorch.constraints import GreaterThan
 from linear_operator.utils.errors import NanError, NotPSDError
 
 from spmt_rl.moments import GPFactors
+from spmt_rl.moments.gp import _se_kernel
 
 __all__ = ["FitResult", "GPModel", "robust_cholesky"]
 
@@ -378,17 +379,11 @@ class GPModel:
                 self._factors = self._sparse_factors() if self.is_sparse else self._exact_factors()
         return self._factors
 
-    def _kernel(self, A, B, ell, sf2):
-        """SE-ARD kernel `(E, P, Q)` of points `A (E|1, P, D)`, `B (E|1, Q, D)`."""
-        A, B = A / ell.unsqueeze(-2), B / ell.unsqueeze(-2)
-        d2 = A.pow(2).sum(-1, keepdim=True) + B.pow(2).sum(-1).unsqueeze(-2) - 2 * A @ B.transpose(-1, -2)
-        return sf2[:, None, None] * torch.exp(-0.5 * d2.clamp_min(0))
-
     def _exact_factors(self) -> GPFactors:
         X, Y = self.train_inputs, self.train_targets
         ell, sf2, sn2 = self.lengthscales, self.signal_var, self.noise_var
         eye = torch.eye(X.shape[0], dtype=_DTYPE)
-        K = self._kernel(X.unsqueeze(0), X.unsqueeze(0), ell, sf2) + sn2[:, None, None] * eye
+        K = _se_kernel(X, X, ell, sf2) + sn2[:, None, None] * eye
         L = robust_cholesky(K, name="the GP kernel matrix")
         beta = torch.cholesky_solve(Y.T.unsqueeze(-1), L).squeeze(-1)
         W = torch.cholesky_inverse(L)
@@ -407,8 +402,8 @@ class GPModel:
         ell, sf2, sn2 = self.lengthscales, self.signal_var, self.noise_var
         M = Z.shape[-2]
         eye = torch.eye(M, dtype=_DTYPE)
-        Kmm = self._kernel(Z.unsqueeze(0), Z.unsqueeze(0), ell, sf2)
-        Kmn = self._kernel(Z.unsqueeze(0), X.unsqueeze(0), ell, sf2)
+        Kmm = _se_kernel(Z, Z, ell, sf2)
+        Kmn = _se_kernel(Z, X, ell, sf2)
         L = robust_cholesky(Kmm, name="the inducing-point kernel matrix")
         V = torch.linalg.solve_triangular(L, Kmn, upper=False) / sn2.sqrt()[:, None, None]
         LB = robust_cholesky(eye + V @ V.transpose(-1, -2), name="the SGPR posterior precision")
@@ -432,7 +427,7 @@ class GPModel:
         X = torch.as_tensor(X, dtype=_DTYPE)
         if X.ndim != 2 or X.shape[1] != self.input_dim:
             raise ValueError(f"X must be (N*, {self.input_dim}), got {tuple(X.shape)}")
-        k = self._kernel(F.support.unsqueeze(0), X.unsqueeze(0), F.lengthscales, F.signal_var)  # (E, N, N*)
+        k = _se_kernel(F.support, X, F.lengthscales, F.signal_var)  # (E, N, N*)
         mean = (F.beta.unsqueeze(-2) @ k).squeeze(-2)
         var = F.signal_var[:, None] - (k * (F.inv_kernel @ k)).sum(-2)
         return mean.T, var.T.clamp_min(0)
