@@ -26,6 +26,22 @@ def held_block_poses(n, seed):
     return out
 
 
+def tracking_errors(env, n, seed, require_tracked=False):
+    """Tracker errors against ground truth over ``n`` random held-block poses, then close the env."""
+    try:
+        env.reset(seed=2, options={"n_blocks": 2})
+        errors = []
+        for q in held_block_poses(n, seed=seed):
+            env._teleport_arm(q)
+            env._track()
+            if require_tracked:
+                assert env._tracked
+            errors.append(np.linalg.norm(env._estimate - env.block_position()))
+    finally:
+        env.close()
+    return errors
+
+
 def test_camera_intrinsics_and_projection_round_trip():
     cam = KinectCamera()
     assert (cam.width, cam.height) == (640, 480)
@@ -136,17 +152,7 @@ def test_back_projecting_the_held_block_recovers_its_centre():
 
 
 def test_tracker_error_over_random_arm_poses():
-    env = SPMTLynxArmEnv()  # Kinect noise on
-    try:
-        env.reset(seed=2, options={"n_blocks": 2})
-        errors = []
-        for q in held_block_poses(12, seed=3):
-            env._teleport_arm(q)
-            env._track()
-            assert env._tracked
-            errors.append(np.linalg.norm(env._estimate - env.block_position()))
-    finally:
-        env.close()
+    errors = tracking_errors(SPMTLynxArmEnv(), 12, seed=3, require_tracked=True)  # Kinect noise on
     assert np.median(errors) < 0.015  # the requirement
     assert np.median(errors) < 0.003 and max(errors) < 0.01  # what the cube fit achieves
 
@@ -155,15 +161,7 @@ def test_surface_offset_only_estimate_is_within_spec():
     """The coarse estimate alone (median surface point pushed along the ray) is good to ~1 cm."""
     env = SPMTLynxArmEnv(depth_noise=False)
     env.tracker.fit_cube = False
-    try:
-        env.reset(seed=2, options={"n_blocks": 2})
-        errors = []
-        for q in held_block_poses(8, seed=4):
-            env._teleport_arm(q)
-            env._track()
-            errors.append(np.linalg.norm(env._estimate - env.block_position()))
-    finally:
-        env.close()
+    errors = tracking_errors(env, 8, seed=4)
     assert np.median(errors) < 0.015
 
 
@@ -203,13 +201,5 @@ def test_egl_renderer_tracks_like_tiny():
         env = SPMTLynxArmEnv(renderer="egl")
     except RuntimeError:
         pytest.skip("EGL renderer plugin not available")
-    try:
-        env.reset(seed=2, options={"n_blocks": 2})
-        errors = []
-        for q in held_block_poses(6, seed=3):
-            env._teleport_arm(q)
-            env._track()
-            errors.append(np.linalg.norm(env._estimate - env.block_position()))
-    finally:
-        env.close()
+    errors = tracking_errors(env, 6, seed=3)
     assert np.median(errors) < 0.003
