@@ -12,11 +12,13 @@ applied by the caller (:func:`squash_moments`, :meth:`Policy.act`), so both path
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from gpytorch.constraints import Positive
 from torch import Tensor, nn
 
-from spmt_rl.moments import affine_moments, gp_moments_from_factors, sin_moments
+from spmt_rl.moments import affine_moments, gp_moments_prepared, prepare_gp, sin_moments
 from spmt_rl.spec import GoalEnvSpec
 
 __all__ = ["AffinePolicy", "Policy", "PolicyFeatures", "RBFPolicy", "make_policy"]
@@ -70,6 +72,11 @@ class Policy(nn.Module):
 
     def pre_squash_moments(self, mean: Tensor, cov: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``(M, V, S^{-1}C)`` of the pre-squash output at ``p ~ N(mean (..., P), cov (..., P, P))``."""
+        return self.moments_fn()(mean, cov)
+
+    def moments_fn(self) -> Callable[[Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]:
+        """:meth:`pre_squash_moments` with everything that depends only on the parameters computed
+        now, for the many calls of one prediction (differentiable: gradients flow to the parameters)."""
         raise NotImplementedError  # pragma: no cover - abstract
 
     def act(self, state: Tensor, target_state: Tensor) -> Tensor:
@@ -94,8 +101,9 @@ class AffinePolicy(Policy):
     def pre_squash(self, p: Tensor) -> Tensor:
         return p @ self.A.T + self.b
 
-    def pre_squash_moments(self, mean, cov):
-        return affine_moments(mean, cov, self.A, self.b, solved_cross=True, validate=False)
+    def moments_fn(self):
+        A, b = self.A, self.b
+        return lambda mean, cov: affine_moments(mean, cov, A, b, solved_cross=True, validate=False)
 
 
 class RBFPolicy(Policy):
@@ -156,13 +164,11 @@ class RBFPolicy(Policy):
         d2 = ((p[..., None, :] - self.centres) / ell).square().sum(-1)  # (..., K)
         return torch.exp(-0.5 * d2) @ beta.T
 
-    def pre_squash_moments(self, mean, cov):
+    def moments_fn(self):
         ell = self.lengthscale
         F = self.output_dim
-        return gp_moments_from_factors(
-            mean, cov, self.centres, self._beta(ell), ell.expand(F, -1), torch.ones(F, dtype=_DT), None,
-            solved_cross=True, validate=False,
-        )  # fmt: skip
+        gp = prepare_gp(self.centres, self._beta(ell), ell.expand(F, -1), torch.ones(F, dtype=_DT), validate=False)
+        return lambda mean, cov: gp_moments_prepared(mean, cov, gp, solved_cross=True)
 
 
 def make_policy(

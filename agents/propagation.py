@@ -13,28 +13,30 @@ to the growing Gaussian ``z`` (so every cross-covariance is kept):
 The expected cost of ``x_{t+1}`` (``t = 0..H-1``; the start state's cost is excluded, as in PILCO) is
 the saturating cost on the augmented state with the target's mean as centre. All training targets
 are one leading batch dimension; there is no Python loop over targets or data.
+
+Speed (issue 9, ``benchmarks/bench_propagation.py``): the step is written against the transforms'
+unchecked kernels (:func:`~spmt_rl.moments.transforms.trig_core`, ``sin_core``, the prepared GP) with
+the index tensors built once, and every cross-covariance a transform adds is formed directly from its
+sparse solved cross (a column selection times the expected Jacobian) rather than through a general
+``join``. The dynamics GP is prepared once per :class:`Propagator`, the policy once per prediction.
+The ``[x, sin/cos]`` Gaussian that the step builds for the policy also gives the cost of ``x_t``,
+so the angles' moments are computed once per step. ``tests/test_agent.py`` checks this step against
+the plain composition of the public transforms and against Monte Carlo.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from spmt_rl.moments import (
-    GPFactors,
-    cross_cov,
-    gp_moments_from_factors,
-    join,
-    marginal,
-    saturating_cost,
-    state_target_joint,
-    trig_moments,
-)
+from spmt_rl.moments import GPFactors, gp_moments_prepared, prepare_gp
+from spmt_rl.moments.transforms import _saturating_core, sin_core, trig_core
 from spmt_rl.spec import GoalEnvSpec
 
-from .policies import Policy, squash_moments
+from .policies import Policy
 
 __all__ = ["Propagator", "Trajectory"]
 
@@ -61,13 +63,18 @@ class Trajectory:
         return Trajectory(*(t.detach() for t in (self.means, self.covs, self.cost_means, self.cost_vars)))
 
 
+def _as_f64(x) -> Tensor:
+    return x.to(_DT) if isinstance(x, Tensor) else torch.tensor(np.asarray(x, dtype=np.float64))
+
+
 class Propagator:
     """Moment-matching rollout of a policy through a GP dynamics model, for a batch of targets.
 
     Args:
         spec: the environment's description (state layout, angles, cost).
         policy: the policy (its parameters receive gradients through :meth:`__call__`).
-        factors: GP factors of the dynamics model (``support (N, D_gp)``, ...), with ``inv_kernel``.
+        factors: GP factors of the dynamics model (``support (N, D_gp)``, ...), with ``inv_kernel``;
+            treated as constants (prepared once here).
         target_cov: `(D, D)` target covariance ``Xi`` in state space (zeros allowed).
         horizon: ``H`` steps.
     """
@@ -90,54 +97,77 @@ class Propagator:
                 f"GP support has {factors.support.shape[-1]} input dims; expected {len(plain) + 2 * A + F} "
                 "(state with angles as sin/cos, then the controls)"
             )
-        # z1 = [x (D), tau - x (D)]; z2 = z1 + [sin, cos] of angles of x then of tau - x (4A)
-        self._trig_idx = ang + [D + a for a in ang]
+        self.gp = prepare_gp(*(t.detach() if t is not None else None for t in factors), validate=True)
+
+        def ix(idx):
+            return torch.tensor(idx, dtype=torch.long)
+
+        # z = [x (D), tau - x (D), trig of x's angles (2A), trig of (tau - x)'s angles (2A), v (F), u (F)]
+        self._trig_idx = ix(ang + [D + a for a in ang])
+        self._trig_rep = self._trig_idx.repeat_interleave(2)  # the input angle of each trig output
         trig_x = [2 * D + j for j in range(2 * A)]
         trig_d = [2 * D + 2 * A + j for j in range(2 * A)]
-        self._policy_idx = plain + trig_x + [D + i for i in plain] + trig_d
+        self._policy_idx = ix(plain + trig_x + [D + i for i in plain] + trig_d)
         z2 = 2 * D + 4 * A
-        self._v_idx = list(range(z2, z2 + F))  # pre-squash controls, z3 = z2 + F
-        u_idx = list(range(z2 + F, z2 + 2 * F))  # controls, z4 = z3 + F
-        self._gp_idx = plain + trig_x + u_idx
-        self._ang = ang
+        self._v_idx = ix(list(range(z2, z2 + F)))  # pre-squash controls
+        self._gp_idx = ix(plain + trig_x + list(range(z2 + F, z2 + 2 * F)))
+        self._aug_idx = ix(list(range(D)) + trig_x)  # the augmented state [x, sin/cos of x's angles]
+        self._ang = ix(ang)
+        self._ang_rep = self._ang.repeat_interleave(2)
         self._cost_weight = torch.tensor(spec.cost_weight, dtype=_DT) / spec.cost_width**2
+
+    @staticmethod
+    def _append(z: Tensor, Z: Tensor, M: Tensor, V: Tensor, C: Tensor) -> tuple[Tensor, Tensor]:
+        """The joint Gaussian of ``[z; y]`` from ``y``'s mean ``M``, covariance ``V`` and ``C = cov[z, y]``."""
+        top = torch.cat([Z, C], -1)
+        bottom = torch.cat([C.mT, 0.5 * (V + V.mT)], -1)
+        return torch.cat([z, M], -1), torch.cat([top, bottom], -2)
+
+    def _with_trig(self, z: Tensor, Z: Tensor, idx: Tensor, rep: Tensor) -> tuple[Tensor, Tensor]:
+        """Append ``[sin, cos]`` of the angles ``z[idx]`` (``rep``: ``idx`` with each entry twice)."""
+        Mt, Vt, jac = trig_core(z[..., idx], Z[..., idx, :][..., idx])
+        return self._append(z, Z, Mt, Vt, Z[..., rep] * jac[..., None, :])
 
     def _augment(self, m: Tensor, S: Tensor) -> tuple[Tensor, Tensor]:
         """Gaussian of the augmented state ``[x, sin/cos of angles]``."""
-        if not self._ang:
+        if self._ang.numel() == 0:
             return m, S
-        Mt, Vt, Jt = trig_moments(m, S, self._ang, solved_cross=True, validate=False)
-        return join(m, S, Mt, Vt, Jt, validate=False)
+        return self._with_trig(m, S, self._ang, self._ang_rep)
 
-    def step(self, m: Tensor, S: Tensor, xi: Tensor) -> tuple[Tensor, Tensor]:
-        """One step: ``x_t ~ N(m (B, D), S (B, D, D))``, targets ``xi (B, D)`` -> ``x_{t+1}``."""
+    def step(self, m: Tensor, S: Tensor, xi: Tensor, policy_moments=None, centre: Tensor | None = None):
+        """One step: ``x_t ~ N(m (B, D), S (B, D, D))``, targets ``xi (B, D)`` -> ``x_{t+1}``.
+
+        Args:
+            policy_moments: the policy's :meth:`~Policy.moments_fn` (made here when None).
+            centre: cost centres (:meth:`cost_centre`); when given, the expected cost of ``x_t`` and its
+                variance are returned too.
+
+        Returns:
+            ``(m', S')``, or ``(m', S', cost_mean, cost_var)`` with a ``centre``.
+        """
         D = self.spec.state_dim
-        z, Z, _ = state_target_joint(m, S, xi, self.target_cov, solved_cross=True, validate=False)
-        if self._trig_idx:
-            Mt, Vt, Jt = trig_moments(z, Z, self._trig_idx, solved_cross=True, validate=False)
-            z, Z = join(z, Z, Mt, Vt, Jt, validate=False)
-        pm, pS = marginal(z, Z, self._policy_idx)
-        Mv, Vv, Jv = self.policy.pre_squash_moments(pm, pS)
-        z, Z = join(z, Z, Mv, Vv, Jv, self._policy_idx, validate=False)
-        vm, vS = marginal(z, Z, self._v_idx)
-        Mu, Vu, Ju = squash_moments(vm, vS, self.policy.u_max)
-        z, Z = join(z, Z, Mu, Vu, Ju, self._v_idx, validate=False)
-        gm, gS = marginal(z, Z, self._gp_idx)
-        f = self.factors
-        Md, Vd, Jd = gp_moments_from_factors(
-            gm,
-            gS,
-            f.support,
-            f.beta,
-            f.lengthscales,
-            f.signal_var,
-            f.inv_kernel,
-            solved_cross=True,
-            validate=False,
-        )
-        C = cross_cov(Z, Jd, self._gp_idx)[..., :D, :]  # cov[x, delta]
+        pol = policy_moments or self.policy.moments_fn()
+        # z = [x; tau - x] (Eq. 11), x and tau independent
+        z = torch.cat([m, xi - m], -1)
+        Z = torch.cat([torch.cat([S, -S], -1), torch.cat([-S, S + self.target_cov], -1)], -2)
+        if self._trig_idx.numel():
+            z, Z = self._with_trig(z, Z, self._trig_idx, self._trig_rep)
+        out = ()
+        if centre is not None:
+            ai = self._aug_idx
+            ec, vc, _ = _saturating_core(z[..., ai], Z[..., ai, :][..., ai], centre, self._cost_weight, True)
+            out = (ec, vc)
+        pi, vi, gi = self._policy_idx, self._v_idx, self._gp_idx
+        Zp = Z[..., pi]  # (B, z, P)
+        Mv, Vv, Jv = pol(z[..., pi], Zp[..., pi, :])
+        z, Z = self._append(z, Z, Mv, Vv, Zp @ Jv)
+        Mu, Vu, ju = sin_core(z[..., vi], Z[..., vi, :][..., vi], self.policy.u_max)  # u = u_max sin(v)
+        z, Z = self._append(z, Z, Mu, Vu, Z[..., vi] * ju[..., None, :])
+        Zg = Z[..., gi]
+        Md, Vd, Jd = gp_moments_prepared(z[..., gi], Zg[..., gi, :], self.gp, solved_cross=True)
+        C = Zg[..., :D, :] @ Jd  # cov[x, delta]
         S_next = S + Vd + C + C.mT
-        return m + Md, 0.5 * (S_next + S_next.mT)
+        return (m + Md, 0.5 * (S_next + S_next.mT)) + out
 
     def cost_centre(self, target_states: Tensor) -> Tensor:
         """The cost's centre: augmented target states `(B, D + 2A)` from state-space targets `(B, D)`."""
@@ -146,24 +176,30 @@ class Propagator:
     def cost(self, m: Tensor, S: Tensor, centre: Tensor) -> tuple[Tensor, Tensor]:
         """Expected saturating cost and its variance `(B,)` at ``x ~ N(m, S)`` (centre from :meth:`cost_centre`)."""
         am, aS = self._augment(m, S)
-        ec, vc, _ = saturating_cost(am, aS, centre, self._cost_weight, validate=False)
+        ec, vc, _ = _saturating_core(am, aS, centre, self._cost_weight, True)
         return ec, vc
 
     def __call__(self, start_mean: Tensor, start_cov: Tensor, target_states: Tensor) -> Trajectory:
         """Predict ``H`` steps from ``x_0 ~ N(start_mean (D,), start_cov (D, D))`` for targets `(B, D)`."""
         xi = torch.as_tensor(target_states, dtype=_DT)
         B, D = xi.shape
-        m = torch.tensor(start_mean, dtype=_DT).expand(B, D)
-        S = torch.tensor(start_cov, dtype=_DT).expand(B, D, D)
+        m = _as_f64(start_mean).expand(B, D)
+        S = _as_f64(start_cov).expand(B, D, D)
         centre = self.cost_centre(xi)
+        pol = self.policy.moments_fn()
         means, covs, ecs, vcs = [m], [S], [], []
-        for _ in range(self.horizon):
-            m, S = self.step(m, S, xi)
-            ec, vc = self.cost(m, S, centre)
+        for t in range(self.horizon):
+            if t == 0:
+                m, S = self.step(m, S, xi, pol)
+            else:  # the step also gives the cost of its start state x_t
+                m, S, ec, vc = self.step(m, S, xi, pol, centre)
+                ecs.append(ec)
+                vcs.append(vc)
             means.append(m)
             covs.append(S)
-            ecs.append(ec)
-            vcs.append(vc)
+        ec, vc = self.cost(m, S, centre)
+        ecs.append(ec)
+        vcs.append(vc)
         return Trajectory(
             torch.stack(means, 1), torch.stack(covs, 1), torch.stack(ecs, 1), torch.stack(vcs, 1)
         )

@@ -346,3 +346,74 @@ def test_cli_train_evaluate_and_resume(tmp_path):
     assert set(out["targets"]) == {"-0.50", "+0.50"}
     assert main(["train", "--preset", "cartpole-tiny", "--run-dir", str(run), "--trials", "3", "--no-progress"]) == 0
     assert len(SPMTPILCO.load(run / "checkpoint.pt", gym.make("SPMTCartPole-v0")).rollouts) == 3
+
+
+def _reference_step(prop: Propagator, m, S, xi):
+    """One step as the plain composition of the public contract functions (checked, general joins)."""
+    from spmt_rl.moments import (
+        cross_cov,
+        gp_moments_from_factors,
+        join,
+        marginal,
+        sin_moments,
+        state_target_joint,
+        trig_moments,
+    )
+
+    spec, D, F, A = prop.spec, prop.spec.state_dim, prop.spec.action_dim, len(prop.spec.angle_dims)
+    ang, plain = list(spec.angle_dims), list(spec.non_angle_dims)
+    trig_x = [2 * D + j for j in range(2 * A)]
+    trig_d = [2 * D + 2 * A + j for j in range(2 * A)]
+    z, Z, _ = state_target_joint(m, S, xi, prop.target_cov, solved_cross=True)
+    Mt, Vt, Jt = trig_moments(z, Z, ang + [D + a for a in ang], solved_cross=True)
+    z, Z = join(z, Z, Mt, Vt, Jt)
+    pidx = plain + trig_x + [D + i for i in plain] + trig_d
+    Mv, Vv, Jv = prop.policy.pre_squash_moments(*marginal(z, Z, pidx))
+    z, Z = join(z, Z, Mv, Vv, Jv, pidx)
+    vidx = list(range(2 * D + 4 * A, 2 * D + 4 * A + F))
+    Mu, Vu, Ju = sin_moments(*marginal(z, Z, vidx), list(range(F)), prop.policy.u_max, solved_cross=True)
+    z, Z = join(z, Z, Mu, Vu, Ju, vidx)
+    gidx = plain + trig_x + [i + F for i in vidx]
+    f = prop.factors
+    Md, Vd, Jd = gp_moments_from_factors(*marginal(z, Z, gidx), *f, solved_cross=True)
+    C = cross_cov(Z, Jd, gidx)[..., :D, :]
+    S1 = S + Vd + C + C.mT
+    return m + Md, 0.5 * (S1 + S1.mT)
+
+
+@pytest.mark.parametrize("kind", ["affine", "rbf"])
+def test_fast_step_equals_composition_of_public_transforms(cartpole_gp, kind):
+    """The propagator's hand-joined step (unchecked kernels, direct cross-covariances, one trig per step
+    shared with the cost) gives what the general contract functions give, values and gradients."""
+    from spmt_rl.moments import join, saturating_cost, trig_moments
+
+    g = torch.Generator().manual_seed(3)
+    policy = AffinePolicy(PolicyFeatures(SPEC), init_scale=0.3, generator=g) if kind == "affine" else rbf_policy()
+    prop = Propagator(SPEC, policy, cartpole_gp.factors(), XI, 3)
+    xi = targets_state([-0.5, 0.2, 0.8])
+    m0 = torch.tensor(SPEC.start_mean).expand(3, 4)
+    S0 = torch.tensor(SPEC.start_cov).expand(3, 4, 4) + 0.01 * torch.eye(4, dtype=DT)
+    centre = prop.cost_centre(xi)
+    weight = torch.tensor(SPEC.cost_weight, dtype=DT) / SPEC.cost_width**2
+
+    def ref_cost(m, S):
+        am, aS = join(m, S, *trig_moments(m, S, list(SPEC.angle_dims), solved_cross=True))
+        return saturating_cost(am, aS, centre, weight)[:2]
+
+    m_f, S_f, ec_f, vc_f = prop.step(m0, S0, xi, centre=centre)
+    m_r, S_r = _reference_step(prop, m0, S0, xi)
+    ec_r, vc_r = ref_cost(m0, S0)
+    for a, b in ((m_f, m_r), (S_f, S_r), (ec_f, ec_r), (vc_f, vc_r)):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
+    # gradients of a scalar of the outputs with respect to the policy parameters
+    params = list(policy.parameters())
+    lf = m_f.square().sum() + S_f.sum() + ec_f.sum()
+    lr = m_r.square().sum() + S_r.sum() + ec_r.sum()
+    for gf, gr in zip(torch.autograd.grad(lf, params), torch.autograd.grad(lr, params), strict=True):
+        torch.testing.assert_close(gf, gr, rtol=1e-8, atol=1e-12)
+    # the whole trajectory's costs: x_1..x_H, the last one from the separate augmentation
+    traj = prop(SPEC.start_mean, SPEC.start_cov, xi)
+    m, S = torch.tensor(SPEC.start_mean).expand(3, 4), torch.tensor(SPEC.start_cov).expand(3, 4, 4)
+    for t in range(3):
+        m, S = _reference_step(prop, m, S, xi)
+        torch.testing.assert_close(traj.cost_means[:, t], ref_cost(m, S)[0], rtol=1e-9, atol=1e-12)

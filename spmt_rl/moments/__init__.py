@@ -17,7 +17,15 @@ Conventions:
     * Only the symmetric part of an input covariance is used by the GP kernel.
 """
 
-from spmt_rl.moments.gp import GPFactors, gp_factors, gp_moments, gp_moments_from_factors
+from spmt_rl.moments.gp import (
+    GPFactors,
+    PreparedGP,
+    gp_factors,
+    gp_moments,
+    gp_moments_from_factors,
+    gp_moments_prepared,
+    prepare_gp,
+)
 from spmt_rl.moments.joining import cross_cov, join, marginal
 from spmt_rl.moments.transforms import (
     affine_moments,
@@ -29,13 +37,16 @@ from spmt_rl.moments.transforms import (
 
 __all__ = [
     "GPFactors",
+    "PreparedGP",
     "affine_moments",
     "cross_cov",
     "gp_factors",
     "gp_moments",
     "gp_moments_from_factors",
+    "gp_moments_prepared",
     "join",
     "marginal",
+    "prepare_gp",
     "saturating_cost",
     "sin_moments",
     "state_target_joint",

@@ -167,6 +167,77 @@ def gp_moments(mean: Tensor, cov: Tensor, inputs: Tensor, targets: Tensor, lengt
                                    solved_cross=solved_cross, validate=False)
 
 
+class PreparedGP(NamedTuple):
+    """:class:`GPFactors` plus everything moment matching derives from the hyperparameters alone.
+
+    Built once by :func:`prepare_gp` (per policy search for the dynamics model, per objective
+    evaluation for an RBF policy) and reused at every step, so a propagation step does only the work
+    that depends on the input Gaussian. Differentiable: the derived tensors keep their autograd
+    history, so gradients still reach ``support``, ``beta``, ``lengthscales`` and ``signal_var``.
+
+    Attributes:
+        support, beta, lengthscales, signal_var, inv_kernel: as in :class:`GPFactors`.
+        inv_l: `(E, D)` ``1 / l``.
+        inv_l2: `(E, D)` ``1 / l^2``.
+        log_sv: `(E,)` ``log s^2``.
+        pairs: the ``K = E (E + 1) / 2`` output pairs ``a <= b``.
+        pair_a, pair_b: `(K,)` their first and second outputs.
+        pair_of: `(E, E)` index of the pair ``(min(a, b), max(a, b))``.
+        pd: `(K, D)` ``P = (L_a^{-1} + L_b^{-1})^{1/2}`` (diagonal).
+        pp: `(K, D, D)` ``P P^T`` entries ``pd_i pd_j``.
+    """
+
+    support: Tensor
+    beta: Tensor
+    lengthscales: Tensor
+    signal_var: Tensor
+    inv_kernel: Tensor | None
+    inv_l: Tensor
+    inv_l2: Tensor
+    log_sv: Tensor
+    pairs: Pairs
+    pair_a: Tensor
+    pair_b: Tensor
+    pair_of: Tensor
+    pd: Tensor
+    pp: Tensor
+
+
+def prepare_gp(support: Tensor, beta: Tensor, lengthscales: Tensor, signal_var: Tensor,
+               inv_kernel: Tensor | None = None, *, validate: bool = True) -> PreparedGP:
+    """The constants of :func:`gp_moments_prepared` (arguments as in :func:`gp_moments_from_factors`)."""
+    if validate:
+        _check_factor_args(support, beta, lengthscales, signal_var, inv_kernel, support.shape[-1])
+    e = beta.shape[0]
+    pairs = upper_pairs(e)
+    dev = support.device
+    ia = torch.tensor([a for a, _ in pairs], device=dev)
+    ib = torch.tensor([b for _, b in pairs], device=dev)
+    pair_of = torch.tensor([[pairs.index((min(a, b), max(a, b))) for b in range(e)] for a in range(e)],
+                           device=dev)
+    inv_l = 1.0 / lengthscales
+    inv_l2 = inv_l.square()
+    pd = torch.sqrt(inv_l2[ia] + inv_l2[ib])
+    return PreparedGP(support, beta, lengthscales, signal_var, inv_kernel, inv_l, inv_l2, torch.log(signal_var),
+                      pairs, ia, ib, pair_of, pd, pd[:, :, None] * pd[:, None, :])
+
+
+def gp_moments_prepared(mean: Tensor, cov: Tensor, gp: PreparedGP, *, solved_cross: bool = False
+                        ) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`gp_moments_from_factors` with its constants prepared (:func:`prepare_gp`); no checks.
+
+    Args:
+        mean: `(..., D)` input mean.
+        cov: `(..., D, D)` input covariance (only its symmetric part is used).
+        gp: the prepared factors.
+        solved_cross: return ``S^{-1} C`` instead of ``C``.
+
+    Returns:
+        ``M: (..., E)``, ``V: (..., E, E)``, ``C: (..., D, E)`` (or ``S^{-1} C``).
+    """
+    return _batched(_moments, mean, cov, gp, contract=contract, solved_cross=solved_cross)
+
+
 def gp_moments_from_factors(mean: Tensor, cov: Tensor, support: Tensor, beta: Tensor, lengthscales: Tensor,
                             signal_var: Tensor, inv_kernel: Tensor | None = None, *,
                             solved_cross: bool = False, validate: bool = True
@@ -176,7 +247,8 @@ def gp_moments_from_factors(mean: Tensor, cov: Tensor, support: Tensor, beta: Te
     The posterior mean is ``m_a(x) = sum_i beta_{a,i} k_a(x, X_i)`` and the latent predictive variance
     ``s_a^2 - k_a(x)^T W_a k_a(x)`` with ``W_a = inv_kernel[a]``. The ``N x N`` work runs through a
     custom ``torch.autograd.Function`` that keeps no ``N x N`` matrix alive for the backward pass; it
-    is differentiable (first order) with respect to every tensor argument.
+    is differentiable (first order) with respect to every tensor argument. For many calls with the
+    same factors, :func:`prepare_gp` once and :func:`gp_moments_prepared` per call do the same.
 
     Args:
         mean: `(..., D)` input mean.
@@ -197,8 +269,8 @@ def gp_moments_from_factors(mean: Tensor, cov: Tensor, support: Tensor, beta: Te
     mean, cov = v.check_gaussian(mean, cov, validate=validate)
     if validate:
         _check_factor_args(support, beta, lengthscales, signal_var, inv_kernel, mean.shape[-1])
-    return _batched(_moments, mean, cov, support, beta, lengthscales, signal_var, inv_kernel,
-                    contract=contract, solved_cross=solved_cross)
+    gp = prepare_gp(support, beta, lengthscales, signal_var, inv_kernel, validate=False)
+    return _batched(_moments, mean, cov, gp, contract=contract, solved_cross=solved_cross)
 
 
 def _gp_moments_autograd(mean: Tensor, cov: Tensor, support: Tensor, beta: Tensor, lengthscales: Tensor,
@@ -210,12 +282,14 @@ def _gp_moments_autograd(mean: Tensor, cov: Tensor, support: Tensor, beta: Tenso
     Used to cross-check values and gradients and as the benchmark's baseline.
     """
     mean, cov = v.check_gaussian(mean, cov, validate=False)
-    return _batched(_moments, mean, cov, support, beta, lengthscales, signal_var, inv_kernel,
-                    contract=contract_autograd, solved_cross=solved_cross)
+    gp = prepare_gp(support, beta, lengthscales, signal_var, inv_kernel, validate=False)
+    return _batched(_moments, mean, cov, gp, contract=contract_autograd, solved_cross=solved_cross)
 
 
 def _batched(fn, mean: Tensor, cov: Tensor, *args, contract: Contract, solved_cross: bool):
     """Flatten the batch dims, call ``fn(m (B, D), S (B, D, D), *args)`` and restore them."""
+    if mean.shape[:-1] != cov.shape[:-2]:
+        mean, cov = v.check_gaussian(mean, cov, validate=False)
     batch, d = mean.shape[:-1], mean.shape[-1]
     m = mean.reshape(-1, d)
     s = cov.reshape(-1, d, d)
@@ -226,21 +300,15 @@ def _batched(fn, mean: Tensor, cov: Tensor, *args, contract: Contract, solved_cr
     return mu.reshape(*batch, e), var.reshape(*batch, e, e), cross.reshape(*batch, d, e)
 
 
-def _moments(m: Tensor, s: Tensor, support: Tensor, beta: Tensor, lengthscales: Tensor, signal_var: Tensor,
-             inv_kernel: Tensor | None, *, contract: Contract) -> tuple[Tensor, Tensor, Tensor]:
+def _moments(m: Tensor, s: Tensor, gp: PreparedGP, *, contract: Contract) -> tuple[Tensor, Tensor, Tensor]:
     """Core: ``m (B, D)``, ``s (B, D, D)`` -> ``M (B, E)``, ``V (B, E, E)``, ``S^{-1}C (B, D, E)``."""
-    nu = support[None] - m[:, None, :]  # (B, N, D)
-    log_sv = torch.log(signal_var)
-    mu, cs = _mean_terms(nu, s, beta, 1.0 / lengthscales, log_sv)
-    e = beta.shape[0]
-    pairs = upper_pairs(e)
-    alpha, gamma, P, R = _pair_factors(nu, s, lengthscales.square().reciprocal(), log_sv, pairs)
-    out1, out2 = contract(alpha, gamma, P, R, beta, inv_kernel, pairs, symmetric_diagonal=True)
-    pair_of = torch.tensor([[pairs.index((min(a, b), max(a, b))) for b in range(e)] for a in range(e)],
-                           device=m.device)
-    var = out1[:, pair_of] - mu[:, :, None] * mu[:, None, :]
-    if inv_kernel is not None:
-        var = var + torch.diag_embed(signal_var - out2)
+    nu = gp.support[None] - m[:, None, :]  # (B, N, D)
+    mu, cs = _mean_terms(nu, s, gp.beta, gp.inv_l, gp.log_sv)
+    alpha, gamma, P, R = _pair_factors(nu, s, gp)
+    out1, out2 = contract(alpha, gamma, P, R, gp.beta, gp.inv_kernel, gp.pairs, symmetric_diagonal=True)
+    var = out1[:, gp.pair_of] - mu[:, :, None] * mu[:, None, :]
+    if gp.inv_kernel is not None:
+        var = var + torch.diag_embed(gp.signal_var - out2)
     return mu, var, cs
 
 
@@ -263,9 +331,8 @@ def _mean_terms(nu: Tensor, s: Tensor, beta: Tensor, inv_l: Tensor, log_sv: Tens
     return bq.sum(-1), cs.mT
 
 
-def _pair_factors(nu: Tensor, s: Tensor, inv_l2: Tensor, log_sv: Tensor, pairs: Pairs
-                  ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Factors with ``log Q_k[i, j] = alpha_k[i] + gamma_k[j] + P_k[i] . R_k[j]`` for ``pairs[k] = (a, b)``.
+def _pair_factors(nu: Tensor, s: Tensor, gp: PreparedGP) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Factors with ``log Q_k[i, j] = alpha_k[i] + gamma_k[j] + P_k[i] . R_k[j]`` for ``gp.pairs[k] = (a, b)``.
 
     ``log Q_ab,ij = log k_a(X_i, m) + log k_b(X_j, m) - 1/2 log|T| + 1/2 z^T G z`` with
     ``z = u_ai + u_bj``, ``u_a = L_a^{-1} nu``, ``G = R^{-1} S = P^{-1} T^{-1} (P S P) P^{-1}``, so that
@@ -275,19 +342,16 @@ def _pair_factors(nu: Tensor, s: Tensor, inv_l2: Tensor, log_sv: Tensor, pairs: 
     Returns:
         ``alpha, gamma: (B, K, N)`` and ``P, R: (B, K, N, D)``.
     """
-    ia = torch.tensor([a for a, _ in pairs], device=s.device)
-    ib = torch.tensor([b for _, b in pairs], device=s.device)
+    ia, ib, inv_l2, pp = gp.pair_a, gp.pair_b, gp.inv_l2, gp.pp
     d = s.shape[-1]
     eye = torch.eye(d, dtype=s.dtype, device=s.device)
-    pd = torch.sqrt(inv_l2[ia] + inv_l2[ib])  # (K, D)
-    pp = pd[:, :, None] * pd[:, None, :]  # (K, D, D)
     psp = s[:, None] * pp  # (B, K, D, D)
     chol = torch.linalg.cholesky(eye + psp)
     logdet = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)  # (B, K)
     gt = torch.cholesky_solve(psp, chol)  # T^{-1} P S P
     g = 0.5 * (gt + gt.mT) / pp  # (B, K, D, D)
     u = nu[:, None] * inv_l2[None, :, None, :]  # (B, E, N, D)
-    logk = log_sv[:, None] - 0.5 * (nu[:, None] * u).sum(-1)  # (B, E, N)
+    logk = gp.log_sv[:, None] - 0.5 * (nu[:, None] * u).sum(-1)  # (B, E, N)
     ua, ub = u[:, ia], u[:, ib]
     uag = ua @ g
     alpha = logk[:, ia] + 0.5 * (uag * ua).sum(-1) - 0.5 * logdet[..., None]

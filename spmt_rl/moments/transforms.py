@@ -47,20 +47,46 @@ def _scale(scale: float | Tensor | None, k: int, repeat: int, like: Tensor, vali
     return scale.repeat_interleave(repeat) if scale.shape[0] == k else scale
 
 
-def _angle_stats(mean: Tensor, cov: Tensor, idx: Tensor):
-    """Building blocks for the moments of ``sin``/``cos`` of ``x[idx]``.
+def _angle_stats(mi: Tensor, sii: Tensor):
+    """Building blocks for the moments of ``sin``/``cos`` of angles ``~ N(mi (..., K), sii (..., K, K))``.
 
-    Returns ``mi (..., K)`` means, ``e = exp(-S_ii / 2) (..., K)``, ``half_e0 = e_i e_j / 2``,
-    ``ep = expm1(S_ij)``, ``em = expm1(-S_ij)``, ``dm = m_i - m_j`` and ``sm = m_i + m_j``
-    (all ``(..., K, K)``).
+    Returns ``e = exp(-S_ii / 2) (..., K)``, ``half_e0 = e_i e_j / 2``, ``ep = expm1(S_ij)``,
+    ``em = expm1(-S_ij)``, ``dm = m_i - m_j`` and ``sm = m_i + m_j`` (all ``(..., K, K)``).
     """
-    mi = mean[..., idx]
-    sii = cov[..., idx, :][..., idx]
     e = torch.exp(-0.5 * torch.diagonal(sii, dim1=-2, dim2=-1))
     half_e0 = 0.5 * e[..., :, None] * e[..., None, :]
     dm = mi[..., :, None] - mi[..., None, :]
     sm = mi[..., :, None] + mi[..., None, :]
-    return mi, e, half_e0, torch.expm1(sii), torch.expm1(-sii), dm, sm
+    return e, half_e0, torch.expm1(sii), torch.expm1(-sii), dm, sm
+
+
+def sin_core(mi: Tensor, sii: Tensor, sc: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``y = sc * sin(a)`` for ``a ~ N(mi (..., K), sii (..., K, K))``: ``M``, ``V`` and the
+    diagonal ``(..., K)`` of the solved cross ``E[dy/da]`` (no checks; the kernel of :func:`sin_moments`)."""
+    e, half_e0, ep, em, dm, sm = _angle_stats(mi, sii)
+    mu = sc * e * torch.sin(mi)
+    var = (sc[:, None] * sc[None, :]) * half_e0 * (ep * torch.cos(dm) - em * torch.cos(sm))
+    return mu, var, sc * e * torch.cos(mi)
+
+
+def trig_core(mi: Tensor, sii: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``y = [sin a_1, cos a_1, ...]`` for ``a ~ N(mi (..., K), sii (..., K, K))``: ``M (..., 2K)``,
+    ``V (..., 2K, 2K)`` and ``jac (..., 2K)``, the nonzero entries of the solved cross ``E[dy/da]``
+    (``y_2k`` and ``y_2k+1`` depend on ``a_k`` only). No checks; the kernel of :func:`trig_moments`."""
+    e, half_e0, ep, em, dm, sm = _angle_stats(mi, sii)
+    cd, cs_, sd, ss = torch.cos(dm), torch.cos(sm), torch.sin(dm), torch.sin(sm)
+    v_ss = half_e0 * (ep * cd - em * cs_)
+    v_cc = half_e0 * (ep * cd + em * cs_)
+    v_sc = half_e0 * (em * ss + ep * sd)  # cov[sin x_i, cos x_j]
+    v_cs = half_e0 * (em * ss - ep * sd)  # cov[cos x_i, sin x_j]
+    # blocks[..., i, u, j, v] = cov[out(i, u), out(j, v)], u, v = 0 (sin) / 1 (cos)
+    blocks = torch.stack([torch.stack([v_ss, v_sc], -1), torch.stack([v_cs, v_cc], -1)], -3)
+    batch, k = mi.shape[:-1], mi.shape[-1]
+    var = blocks.reshape(*batch, 2 * k, 2 * k)
+    es, ec = e * torch.sin(mi), e * torch.cos(mi)
+    mu = torch.stack([es, ec], -1).reshape(*batch, 2 * k)
+    jac = torch.stack([ec, -es], -1).reshape(*batch, 2 * k)
+    return mu, var, jac
 
 
 def _selector(idx: Tensor, d: int, like: Tensor) -> Tensor:
@@ -87,10 +113,8 @@ def sin_moments(mean: Tensor, cov: Tensor, idx: Index, scale: float | Tensor = 1
     d = mean.shape[-1]
     idx = v.check_index("idx", idx, d, mean.device)
     sc = _scale(scale, idx.numel(), 1, mean, validate)
-    mi, e, half_e0, ep, em, dm, sm = _angle_stats(mean, cov, idx)
-    mu = sc * e * torch.sin(mi)
-    var = (sc[:, None] * sc[None, :]) * half_e0 * (ep * torch.cos(dm) - em * torch.cos(sm))
-    cs = _selector(idx, d, mean) * (sc * e * torch.cos(mi))[..., None, :]
+    mu, var, jac = sin_core(mean[..., idx], cov[..., idx, :][..., idx], sc)
+    cs = _selector(idx, d, mean) * jac[..., None, :]
     return mu, var, _finish(cov, cs, solved_cross)
 
 
@@ -115,17 +139,7 @@ def trig_moments(mean: Tensor, cov: Tensor, idx: Index, scale: float | Tensor | 
     idx = v.check_index("idx", idx, d, mean.device)
     k = idx.numel()
     sc = _scale(scale, k, 2, mean, validate)
-    mi, e, half_e0, ep, em, dm, sm = _angle_stats(mean, cov, idx)
-    v_ss = half_e0 * (ep * torch.cos(dm) - em * torch.cos(sm))
-    v_cc = half_e0 * (ep * torch.cos(dm) + em * torch.cos(sm))
-    v_sc = half_e0 * (em * torch.sin(sm) + ep * torch.sin(dm))  # cov[sin x_i, cos x_j]
-    v_cs = half_e0 * (em * torch.sin(sm) - ep * torch.sin(dm))  # cov[cos x_i, sin x_j]
-    # blocks[..., i, j, u, v] = cov[out(i, u), out(j, v)], u, v = 0 (sin) / 1 (cos)
-    blocks = torch.stack([torch.stack([v_ss, v_sc], -1), torch.stack([v_cs, v_cc], -1)], -2)
-    batch = mean.shape[:-1]
-    var = blocks.transpose(-3, -2).reshape(*batch, 2 * k, 2 * k)
-    mu = torch.stack([e * torch.sin(mi), e * torch.cos(mi)], -1).reshape(*batch, 2 * k)
-    jac = torch.stack([e * torch.cos(mi), -e * torch.sin(mi)], -1).reshape(*batch, 2 * k)
+    mu, var, jac = trig_core(mean[..., idx], cov[..., idx, :][..., idx])
     cs = _selector(idx.repeat_interleave(2), d, mean) * jac[..., None, :]
     if sc is not None:
         mu, var, cs = sc * mu, (sc[:, None] * sc[None, :]) * var, sc * cs
@@ -163,21 +177,27 @@ def saturating_cost(mean: Tensor, cov: Tensor, target: Tensor, weight: Tensor, *
                          f"got {tuple(weight.shape)}")
     if validate:
         v.check_psd("weight", weight)
+    return _saturating_core(mean, cov, target, weight, solved_cross)
+
+
+def _saturating_core(mean: Tensor, cov: Tensor, target: Tensor, weight: Tensor, solved_cross: bool):
+    """:func:`saturating_cost` without checks. Both moments ``log E[exp(-c/2 (x - z)^T W (x - z))]``
+    (``c = 1, 2``) come from one batched LU solve with ``A_c = I + c S W``."""
+    d = mean.shape[-1]
     delta = (mean - target)[..., None]  # (..., D, 1)
     eye = torch.eye(d, dtype=mean.dtype, device=mean.device)
     sw = cov @ weight
-
-    def log_moment(c: float) -> tuple[Tensor, Tensor]:
-        """``log E[exp(-c/2 (x - z)^T W (x - z))]`` and ``W (I + c S W)^{-1} delta``."""
-        a = eye + c * sw
-        wy = weight @ torch.linalg.solve(a, delta)
-        return -0.5 * torch.linalg.slogdet(a)[1] - 0.5 * c * (delta * wy).sum((-2, -1)), wy[..., 0]
-
-    log_g1, wy1 = log_moment(1.0)
-    log_g2, _ = log_moment(2.0)
+    c = torch.tensor([1.0, 2.0], dtype=mean.dtype, device=mean.device).view(2, *([1] * sw.dim()))
+    batch = torch.broadcast_shapes(delta.shape[:-2], sw.shape[:-2])
+    a = (eye + c * sw).expand(2, *batch, d, d)
+    lu, piv = torch.linalg.lu_factor(a)
+    wy = weight @ torch.linalg.lu_solve(lu, piv, delta.expand(2, *batch, d, 1))  # (2, ..., D, 1)
+    logdet = torch.log(torch.diagonal(lu, dim1=-2, dim2=-1).abs()).sum(-1)  # |A_c| > 0
+    log_g = -0.5 * logdet - 0.5 * c[..., 0, 0] * (delta * wy).sum((-2, -1))
+    log_g1, log_g2 = log_g[0], log_g[1]
     g1 = torch.exp(log_g1)
     variance = torch.exp(2 * log_g1) * torch.expm1(log_g2 - 2 * log_g1)
-    cs = g1[..., None] * wy1
+    cs = g1[..., None] * wy[0, ..., 0]
     cross = cs if solved_cross else (cov @ cs[..., None])[..., 0]
     return 1 - g1, variance, cross
 

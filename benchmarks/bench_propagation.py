@@ -1,0 +1,228 @@
+"""Benchmark of the policy-search objective: ``J(theta)`` and ``dJ/dtheta`` for the cart-pole.
+
+One evaluation is what L-BFGS calls hundreds of times per policy search: the moment-matching
+rollout of the policy through the GP dynamics model over ``H = 40`` steps for every training
+target (one batch), the summed expected costs averaged over the targets, and the backward pass to
+the policy parameters. The model is a GP fitted to random-action cart-pole rollouts (GP inputs
+``x, x_dot, theta_dot, sin theta, cos theta, u``: ``D = 6``, ``E = 4`` outputs), as in a real run.
+
+Cases: ``N in {200, 700}`` transitions (700 is above the sparse threshold: SGPR with ``M = 300``
+inducing inputs, so the moment matching runs on 300 support points), ``{1, 5}`` targets, policy
+affine or RBF (100 basis functions). The first row (N = 200, 1 target, affine) is the anchor of
+issue 9: the original MATLAB PILCO under GNU Octave takes 0.62 s there on this machine type.
+
+Per case: median wall time of J + dJ over ``--repeats`` evaluations (after one warm-up), the
+peak memory of one evaluation (tracemalloc cannot see torch's allocations, so: ``VmHWM`` of this
+process after resetting it through ``/proc/self/clear_refs``, glibc's mmap threshold pinned low so
+freed tensors go back to the OS), and the bound. The bound: the float64 GEMM rate and ``torch.exp``
+throughput are measured in the same run; one evaluation needs ``n_exp`` kernel exponentials (the
+``N x N`` matrices of the output pairs ``a <= b`` of the dynamics GP and of the RBF policy, formed
+in the forward and, for the GP's ``inv_kernel`` diagonal pairs, never again) and ``n_flop`` GEMM
+flops (the exponent GEMM ``2 N^2 (D + 2)``, the forward contractions and the backward's
+``2 N^2 (2 (D + 1))`` products per pair); ``bound_s = n_exp / exp_rate + n_flop / gemm_rate``
+and ``x_bound = time / bound_s``.
+
+Usage: ``python benchmarks/bench_propagation.py [--quick] [--repeats R] [--threads T] [--json FILE]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import os
+import statistics
+import sys
+import time
+import warnings
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+F64 = torch.float64
+H = 40
+
+
+@dataclass
+class Case:
+    n: int
+    targets: int
+    policy: str
+
+    @property
+    def name(self) -> str:
+        return f"N={self.n} targets={self.targets} {self.policy}"
+
+
+CASES = [Case(200, 1, "affine"), Case(200, 5, "affine"), Case(200, 1, "rbf"), Case(200, 5, "rbf"),
+         Case(700, 1, "affine"), Case(700, 5, "affine"), Case(700, 1, "rbf"), Case(700, 5, "rbf")]
+QUICK = [Case(200, 1, "affine"), Case(200, 5, "rbf")]
+TARGETS = {1: [0.0], 5: [-1.0, -0.5, 0.0, 0.5, 1.0]}
+
+
+def make_agent(case: Case, seed: int = 0):
+    """An agent whose GP is fitted to ``case.n`` random-action transitions, policy parameters perturbed."""
+    import gymnasium as gym
+
+    import spmt_rl  # noqa: F401
+    from spmt_rl.agents import SPMTPILCO
+
+    env = gym.make("SPMTCartPole-v0")
+    xi = np.diag([0.1**2, 0, 0, 0]) if case.targets > 1 else None
+    agent = SPMTPILCO(env, TARGETS[case.targets], xi, policy=case.policy, horizon=H, seed=seed, progress=False,
+                      gp_iters=30)
+    while sum(len(r["states"]) for r in agent.rollouts) < case.n:
+        agent.rollouts.append(agent._rollout(agent.training_targets[0], random_actions=True))
+    X, Y = agent._dataset()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        agent.model.fit(X[: case.n], Y[: case.n])
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in agent.policy.parameters():
+            p.add_(0.1 * torch.randn(p.shape, generator=g, dtype=F64))
+    return agent
+
+
+def evaluate(agent, prop) -> float:
+    """One J + dJ/dtheta (gradients accumulate into the policy's .grad, as in L-BFGS's closure)."""
+    agent.policy.zero_grad()
+    loss, _ = agent.objective(prop)
+    loss.backward()
+    return loss.item()
+
+
+def counts(agent) -> tuple[float, float]:
+    """Kernel exponentials and GEMM flops of one J + dJ (see the module docstring)."""
+    f = agent.model.factors()
+    n, d = f.support.shape
+    e = f.beta.shape[0]
+    b = len(agent.training_targets)
+    n_exp = 0.0
+    n_flop = 0.0
+    pairs_gp = e * (e + 1) / 2
+    n_exp += pairs_gp * n * n
+    # forward: exponent GEMM + x^T Q products (2 (D + 1) columns, both sides); diagonal pairs with W twice
+    n_flop += pairs_gp * 2 * n * n * (d + 2) + (pairs_gp + e) * 2 * n * n * 2 * (d + 1)
+    pol = agent.policy
+    if hasattr(pol, "centres"):
+        k, p = pol.centres.shape
+        fo = pol.output_dim
+        pairs_pol = fo * (fo + 1) / 2
+        n_exp += pairs_pol * k * k
+        n_flop += pairs_pol * (2 * k * k * (p + 2) + 2 * k * k * 2 * (p + 1))
+    return n_exp * b * H, n_flop * b * H
+
+
+def gemm_rate(threads: int) -> float:
+    a = torch.randn(1024, 1024, dtype=F64)
+    c = a @ a
+    t0 = time.perf_counter()
+    reps = 5
+    for _ in range(reps):
+        torch.mm(a, a, out=c)
+    return reps * 2 * 1024**3 / (time.perf_counter() - t0)
+
+
+def exp_rate() -> float:
+    x = torch.rand(2**22, dtype=F64)
+    y = torch.empty_like(x)
+    torch.exp(x, out=y)
+    reps = 10
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        torch.exp(x, out=y)
+    return reps * x.numel() / (time.perf_counter() - t0)
+
+
+def _vm_hwm_mb() -> float:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _vm_rss_mb() -> float:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def peak_mb(fn) -> float:
+    """Peak resident-memory increase of ``fn()`` (Linux; NaN elsewhere)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+    except OSError:
+        return float("nan")
+    base = _vm_rss_mb()
+    fn()
+    return _vm_hwm_mb() - base
+
+
+def run_case(case: Case, repeats: int, gemm: float, expr: float) -> dict:
+    agent = make_agent(case)
+    prop = agent._propagator()
+    evaluate(agent, prop)  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        loss = evaluate(agent, prop)
+        times.append(time.perf_counter() - t0)
+    t = statistics.median(times)
+    mem = peak_mb(lambda: evaluate(agent, prop))
+    n_exp, n_flop = counts(agent)
+    bound = n_exp / expr + n_flop / gemm
+    return {**asdict(case), "support": int(agent.model.factors().support.shape[0]), "J": loss, "time_s": t,
+            "min_s": min(times), "peak_mb": mem, "n_exp": n_exp, "n_flop": n_flop, "bound_s": bound,
+            "x_bound": t / bound}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="two cases only")
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    ap.add_argument("--json", default=None, help="also write the results to this file")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:  # return freed memory to the OS, so that VmHWM deltas measure what one evaluation holds
+        ctypes.CDLL("libc.so.6").mallopt(-3, 64 * 1024)  # M_MMAP_THRESHOLD
+    except OSError:
+        pass
+    gemm, expr = gemm_rate(torch.get_num_threads()), exp_rate()
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs; "
+          f"float64 GEMM {gemm / 1e9:.1f} GFLOP/s, exp {expr / 1e9:.3f} G elements/s")
+    rows = []
+    head = (f"{'case':<28} {'support':>7} {'time s':>8} {'min s':>8} {'peak MB':>8} {'exp (M)':>8} "
+            f"{'GFLOP':>7} {'bound s':>8} {'x bound':>8}")
+    print(head)
+    for case in QUICK if args.quick else CASES:
+        r = run_case(case, args.repeats, gemm, expr)
+        rows.append(r)
+        print(f"{case.name:<28} {r['support']:>7} {r['time_s']:>8.3f} {r['min_s']:>8.3f} {r['peak_mb']:>8.1f} "
+              f"{r['n_exp'] / 1e6:>8.1f} {r['n_flop'] / 1e9:>7.2f} {r['bound_s']:>8.3f} {r['x_bound']:>8.1f}",
+              flush=True)
+    base = {(r["n"], r["policy"]): r["time_s"] for r in rows if r["targets"] == 1}
+    for r in rows:
+        if r["targets"] > 1 and (r["n"], r["policy"]) in base:
+            print(f"N={r['n']} {r['policy']}: {r['targets']} targets cost "
+                  f"{r['time_s'] / base[(r['n'], r['policy'])]:.2f}x one target")
+    anchor = next((r for r in rows if (r["n"], r["targets"], r["policy"]) == (200, 1, "affine")), None)
+    if anchor:
+        print(f"anchor (N=200, 1 target, affine): {anchor['time_s']:.3f} s = "
+              f"{0.62 / anchor['time_s']:.1f}x faster than MATLAB PILCO under Octave (0.62 s)")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"torch": torch.__version__, "threads": torch.get_num_threads(), "gemm_flops": gemm,
+                       "exp_per_s": expr, "cases": rows}, fh, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
