@@ -19,6 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
+from spmt_rl.arm_experiment import TEST_BLOCKS, TRAIN_BLOCKS, block_goal
+from spmt_rl.envs.lynx_kinematics import BLOCK_SIZE as _B
+
 __all__ = ["PRESETS", "Preset", "evaluate", "main", "train"]
 
 log = logging.getLogger("spmt_rl")
@@ -29,7 +32,7 @@ class Preset:
     """A named experiment configuration (paper section 5.1 unless stated)."""
 
     env_id: str
-    training_targets: tuple[float, ...]
+    training_targets: tuple  # scalars (1-D targets) or tuples
     target_cov_diag: tuple[float, ...]
     trials: int
     policy: str = "rbf"
@@ -38,9 +41,24 @@ class Preset:
 
 
 PRESETS: dict[str, Preset] = {
-    "cartpole-single": Preset("SPMTCartPole-v0", (0.0,), (0.0, 0.0, 0.0, 0.0), trials=15),
+    # 150 L-BFGS iterations per policy search, as PILCO's cart-pole (opt.length = 150): with 50, two of
+    # four seeds stalled or stayed brittle within 15 trials
+    "cartpole-single": Preset(
+        "SPMTCartPole-v0", (0.0,), (0.0, 0.0, 0.0, 0.0), trials=15, agent_kwargs={"policy_iters": 150}
+    ),
     "cartpole-exp1": Preset("SPMTCartPole-v0", (-1.0, -0.5, 0.0, 0.5, 1.0), (0.1**2, 0.0, 0.0, 0.0), trials=20),
     "cartpole-exp2": Preset("SPMTCartPole-v0", (-1.0, -0.5, 0.0, 0.5, 1.0), (0.0, 0.0, 0.0, 0.0), trials=20),
+    # paper section 5.2: blocks 2, 4, 5 as training targets, Xi = b^2/4 I, 16 trials of 5 s, affine, theta = 0
+    "arm-stack": Preset(
+        "SPMTLynxArm-v0", tuple(block_goal(j) for j in TRAIN_BLOCKS), (_B**2 / 4,) * 3, trials=16,
+        policy="affine", horizon=10,
+    ),
+    # the baseline: one independently trained affine controller per block, 10 trials each (paper: 50 in all)
+    **{
+        f"arm-block{j}": Preset("SPMTLynxArm-v0", (block_goal(j),), (0.0,) * 3, trials=10, policy="affine",
+                                horizon=10)
+        for j in TEST_BLOCKS
+    },
     "cartpole-tiny": Preset(
         "SPMTCartPole-v0", (-0.5, 0.5), (0.0, 0.0, 0.0, 0.0), trials=3, horizon=10,
         agent_kwargs={"num_basis": 10, "policy_iters": 5, "gp_iters": 30},
@@ -56,8 +74,10 @@ def _make_env(env_id: str, **kwargs):
     return gym.make(env_id, **kwargs)
 
 
-def train(preset: str, run_dir: Path, trials: int | None = None, seed: int = 0, progress: bool = True):
-    """Train (or resume) a preset in ``run_dir``; returns the agent."""
+def train(preset: str, run_dir: Path, trials: int | None = None, seed: int = 0, progress: bool = True,
+          **overrides):
+    """Train (or resume) a preset in ``run_dir``; returns the agent. ``overrides``: :class:`AgentConfig`
+    fields that replace the preset's (new runs only; a resumed run keeps its saved configuration)."""
     from spmt_rl.agents.spmt_pilco import SPMTPILCO
 
     if preset not in PRESETS:
@@ -71,10 +91,11 @@ def train(preset: str, run_dir: Path, trials: int | None = None, seed: int = 0, 
     else:
         agent = SPMTPILCO(
             env, list(p.training_targets), np.diag(p.target_cov_diag), policy=p.policy, horizon=p.horizon,
-            seed=seed, log_dir=run_dir, progress=progress, **p.agent_kwargs,
+            seed=seed, log_dir=run_dir, progress=progress, **{**p.agent_kwargs, **overrides},
         )  # fmt: skip
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "preset.json").write_text(json.dumps({"name": preset, **asdict(replace(p))}, indent=2))
+        info = {"name": preset, **asdict(replace(p)), "overrides": overrides}
+        (run_dir / "preset.json").write_text(json.dumps(info, indent=2))
     return agent.learn(trials or p.trials)
 
 
@@ -86,6 +107,10 @@ def evaluate(run_dir: Path, rollouts: int = 10, seed: int = 12345) -> dict:
     if not ckpt.exists():
         raise FileNotFoundError(f"no checkpoint.pt in {run_dir}")
     preset = json.loads((run_dir / "preset.json").read_text())
+    if preset["env_id"] == "SPMTLynxArm-v0":
+        from spmt_rl.arm_experiment import evaluate_arm
+
+        return evaluate_arm(run_dir, rollouts, seed)
     env = _make_env(preset["env_id"])
     agent = SPMTPILCO.load(ckpt, env, progress=False)
     results = {}
@@ -124,20 +149,27 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--run-dir", type=Path, default=None, help="default: runs/<preset>-seed<S>")
     t.add_argument("--no-progress", action="store_true")
+    t.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    t.add_argument("--policy-iters", type=int, default=None, help="override the preset's L-BFGS iterations")
     e = sub.add_parser("evaluate", help="evaluate a run's policy at its training targets")
     e.add_argument("run_dir", type=Path)
     e.add_argument("--rollouts", type=int, default=10)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     if args.command == "train":
+        if args.threads:
+            import torch
+
+            torch.set_num_threads(args.threads)
         run_dir = args.run_dir or Path("runs") / f"{args.preset}-seed{args.seed}"
-        agent = train(args.preset, run_dir, args.trials, args.seed, progress=not args.no_progress)
+        overrides = {} if args.policy_iters is None else {"policy_iters": args.policy_iters}
+        agent = train(args.preset, run_dir, args.trials, args.seed, progress=not args.no_progress, **overrides)
         last = agent.history[-1]
         log.info("done: %d trials, last cost sum %.3f", len(agent.history), last["cost_sum"])
         log.info("logs and checkpoint in %s (tensorboard --logdir %s)", run_dir, run_dir)
     else:
         out = evaluate(args.run_dir, args.rollouts)
-        for tau, r in out["targets"].items():
+        for tau, r in out.get("targets", {}).items():
             log.info(
                 "target %s: mean cost per step %.4f ± %s (95%%), last 2 s %.4f",
                 tau, r["mean_cost_per_step"], r["stderr95"], r["mean_cost_per_step_last_2s"],

@@ -6,7 +6,7 @@ import torch
 from torch.autograd import gradcheck
 
 from spmt_rl.moments import GPFactors, _kernel, gp_factors, gp_moments, gp_moments_from_factors
-from spmt_rl.moments._kernel import ExpBilinearContract, contract_autograd, upper_pairs
+from spmt_rl.moments._kernel import ExpPairContract, contract_autograd, pair_order
 from spmt_rl.moments.gp import _gp_moments_autograd
 
 F64 = torch.float64
@@ -147,24 +147,23 @@ def test_gradcheck_gp_moments_through_factors():
 def test_gradcheck_kernel_function():
     g = torch.Generator().manual_seed(4)
     bsz, e, n, d = 2, 2, 5, 3
-    pairs = upper_pairs(e)
-    k = len(pairs)
-    alpha, gamma = 0.3 * _randn(g, bsz, k, n), 0.3 * _randn(g, bsz, k, n)
-    P, R = 0.3 * _randn(g, bsz, k, n, d), 0.3 * _randn(g, bsz, k, n, d)
-    beta, w = _randn(g, e, n), _randn(g, e, n, n)
-    args = [t.requires_grad_() for t in (alpha, gamma, P, R, beta, w)]
-    assert gradcheck(lambda *a: ExpBilinearContract.apply(*a, pairs, True, False), args)
-    # symmetric diagonal blocks (gamma = alpha, R = P on the diagonal pairs, W symmetric): one-GEMM path
-    k_diag = [k for k, (a, b) in enumerate(pairs) if a == b]
+    k = len(pair_order(e))
+    p, r = 0.3 * _randn(g, k, bsz, n, d + 1), 0.3 * _randn(g, k, bsz, n, d + 1)
+    beta_a, beta_b, w = _randn(g, k, n), _randn(g, k, n), _randn(g, e, n, n)
+    args = [t.requires_grad_() for t in (p, r, beta_a, beta_b, w)]
+    assert gradcheck(lambda *a: ExpPairContract.apply(*a, e, True, False), args)
+    # symmetric diagonal blocks (r = p with the alpha/gamma columns swapped, beta_b = beta_a, W
+    # symmetric, on the diagonal pairs): the one-GEMM path
 
-    def symmetric(alpha, gamma, P, R, beta, w):
-        gamma, R = gamma.clone(), R.clone()
-        gamma[:, k_diag], R[:, k_diag] = alpha[:, k_diag], P[:, k_diag]
-        return ExpBilinearContract.apply(alpha, gamma, P, R, beta, 0.5 * (w + w.mT), pairs, True, True)
+    def symmetric(p, r, beta_a, beta_b, w):
+        # r = p on the diagonal pairs: Q = exp(P P^T + alpha 1^T + 1 alpha^T) = Q^T
+        r = torch.cat([p[:e], r[e:]], 0)
+        beta_b = torch.cat([beta_a[:e], beta_b[e:]], 0)
+        return ExpPairContract.apply(p, r, beta_a, beta_b, 0.5 * (w + w.mT), e, True, True)
     assert gradcheck(symmetric, args)
     # the autograd reference agrees
-    outs = ExpBilinearContract.apply(*args, pairs, False, False)
-    torch.testing.assert_close(outs, contract_autograd(*args, pairs))
+    outs = ExpPairContract.apply(*args, e, False, False)
+    torch.testing.assert_close(outs, contract_autograd(*args, e))
 
 
 @pytest.mark.parametrize("with_w", [True, False])

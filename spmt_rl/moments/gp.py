@@ -29,11 +29,11 @@ import torch
 from torch import Tensor
 
 from spmt_rl.moments import _validate as v
-from spmt_rl.moments._kernel import Pairs, contract, contract_autograd, upper_pairs
+from spmt_rl.moments._kernel import Pairs, contract, contract_autograd, pair_order
 
 __all__ = ["GPFactors", "gp_factors", "gp_moments", "gp_moments_from_factors"]
 
-Contract = Callable[[Tensor, Tensor, Tensor, "Tensor | None", Pairs], tuple[Tensor, Tensor]]
+Contract = Callable[..., tuple[Tensor, Tensor]]
 
 
 class GPFactors(NamedTuple):
@@ -180,8 +180,10 @@ class PreparedGP(NamedTuple):
         inv_l: `(E, D)` ``1 / l``.
         inv_l2: `(E, D)` ``1 / l^2``.
         log_sv: `(E,)` ``log s^2``.
-        pairs: the ``K = E (E + 1) / 2`` output pairs ``a <= b``.
+        pairs: the ``K = E (E + 1) / 2`` output pairs ``a <= b``, the diagonal ones first
+            (:func:`~spmt_rl.moments._kernel.pair_order`).
         pair_a, pair_b: `(K,)` their first and second outputs.
+        beta_a, beta_b: `(K, N)` the weights of those outputs.
         pair_of: `(E, E)` index of the pair ``(min(a, b), max(a, b))``.
         pd: `(K, D)` ``P = (L_a^{-1} + L_b^{-1})^{1/2}`` (diagonal).
         pp: `(K, D, D)` ``P P^T`` entries ``pd_i pd_j``.
@@ -198,6 +200,8 @@ class PreparedGP(NamedTuple):
     pairs: Pairs
     pair_a: Tensor
     pair_b: Tensor
+    beta_a: Tensor
+    beta_b: Tensor
     pair_of: Tensor
     pd: Tensor
     pp: Tensor
@@ -209,7 +213,7 @@ def prepare_gp(support: Tensor, beta: Tensor, lengthscales: Tensor, signal_var: 
     if validate:
         _check_factor_args(support, beta, lengthscales, signal_var, inv_kernel, support.shape[-1])
     e = beta.shape[0]
-    pairs = upper_pairs(e)
+    pairs = pair_order(e)
     dev = support.device
     ia = torch.tensor([a for a, _ in pairs], device=dev)
     ib = torch.tensor([b for _, b in pairs], device=dev)
@@ -219,7 +223,7 @@ def prepare_gp(support: Tensor, beta: Tensor, lengthscales: Tensor, signal_var: 
     inv_l2 = inv_l.square()
     pd = torch.sqrt(inv_l2[ia] + inv_l2[ib])
     return PreparedGP(support, beta, lengthscales, signal_var, inv_kernel, inv_l, inv_l2, torch.log(signal_var),
-                      pairs, ia, ib, pair_of, pd, pd[:, :, None] * pd[:, None, :])
+                      pairs, ia, ib, beta[ia], beta[ib], pair_of, pd, pd[:, :, None] * pd[:, None, :])
 
 
 def gp_moments_prepared(mean: Tensor, cov: Tensor, gp: PreparedGP, *, solved_cross: bool = False
@@ -304,11 +308,12 @@ def _moments(m: Tensor, s: Tensor, gp: PreparedGP, *, contract: Contract) -> tup
     """Core: ``m (B, D)``, ``s (B, D, D)`` -> ``M (B, E)``, ``V (B, E, E)``, ``S^{-1}C (B, D, E)``."""
     nu = gp.support[None] - m[:, None, :]  # (B, N, D)
     mu, cs = _mean_terms(nu, s, gp.beta, gp.inv_l, gp.log_sv)
-    alpha, gamma, P, R = _pair_factors(nu, s, gp)
-    out1, out2 = contract(alpha, gamma, P, R, gp.beta, gp.inv_kernel, gp.pairs, symmetric_diagonal=True)
-    var = out1[:, gp.pair_of] - mu[:, :, None] * mu[:, None, :]
+    p, r = _pair_factors(nu, s, gp)
+    e = gp.beta.shape[0]
+    out1, out2 = contract(p, r, gp.beta_a, gp.beta_b, gp.inv_kernel, e, symmetric_diagonal=True)
+    var = out1.mT[:, gp.pair_of] - mu[:, :, None] * mu[:, None, :]
     if gp.inv_kernel is not None:
-        var = var + torch.diag_embed(gp.signal_var - out2)
+        var = var + torch.diag_embed(gp.signal_var - out2.mT)
     return mu, var, cs
 
 
@@ -331,8 +336,8 @@ def _mean_terms(nu: Tensor, s: Tensor, beta: Tensor, inv_l: Tensor, log_sv: Tens
     return bq.sum(-1), cs.mT
 
 
-def _pair_factors(nu: Tensor, s: Tensor, gp: PreparedGP) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Factors with ``log Q_k[i, j] = alpha_k[i] + gamma_k[j] + P_k[i] . R_k[j]`` for ``gp.pairs[k] = (a, b)``.
+def _pair_factors(nu: Tensor, s: Tensor, gp: PreparedGP) -> tuple[Tensor, Tensor]:
+    """Rows with ``log Q_k[i, j] = p_k[i] . r_k[j]`` for ``gp.pairs[k] = (a, b)``, pair-major.
 
     ``log Q_ab,ij = log k_a(X_i, m) + log k_b(X_j, m) - 1/2 log|T| + 1/2 z^T G z`` with
     ``z = u_ai + u_bj``, ``u_a = L_a^{-1} nu``, ``G = R^{-1} S = P^{-1} T^{-1} (P S P) P^{-1}``, so that
@@ -340,20 +345,20 @@ def _pair_factors(nu: Tensor, s: Tensor, gp: PreparedGP) -> tuple[Tensor, Tensor
     (without the determinant), ``P_i = G u_ai`` and ``R_j = u_bj``.
 
     Returns:
-        ``alpha, gamma: (B, K, N)`` and ``P, R: (B, K, N, D)``.
+        ``p = [P, alpha]``, ``r = [R, gamma]``: `(K, B, N, D + 1)`.
     """
-    ia, ib, inv_l2, pp = gp.pair_a, gp.pair_b, gp.inv_l2, gp.pp
+    ia, ib = gp.pair_a, gp.pair_b
     d = s.shape[-1]
     eye = torch.eye(d, dtype=s.dtype, device=s.device)
-    psp = s[:, None] * pp  # (B, K, D, D)
+    psp = s * gp.pp[:, None]  # (K, B, D, D)
     chol = torch.linalg.cholesky(eye + psp)
-    logdet = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)  # (B, K)
+    logdet = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)  # (K, B)
     gt = torch.cholesky_solve(psp, chol)  # T^{-1} P S P
-    g = 0.5 * (gt + gt.mT) / pp  # (B, K, D, D)
-    u = nu[:, None] * inv_l2[None, :, None, :]  # (B, E, N, D)
-    logk = gp.log_sv[:, None] - 0.5 * (nu[:, None] * u).sum(-1)  # (B, E, N)
-    ua, ub = u[:, ia], u[:, ib]
+    g = 0.5 * (gt + gt.mT) / gp.pp[:, None]  # (K, B, D, D)
+    u = nu * gp.inv_l2[:, None, None, :]  # (E, B, N, D)
+    logk = gp.log_sv[:, None, None] - 0.5 * (nu * u).sum(-1)  # (E, B, N)
+    ua, ub = u[ia], u[ib]
     uag = ua @ g
-    alpha = logk[:, ia] + 0.5 * (uag * ua).sum(-1) - 0.5 * logdet[..., None]
-    gamma = logk[:, ib] + 0.5 * ((ub @ g) * ub).sum(-1)
-    return alpha, gamma, uag, ub
+    alpha = logk[ia] + 0.5 * (uag * ua).sum(-1) - 0.5 * logdet[..., None]
+    gamma = logk[ib] + 0.5 * ((ub @ g) * ub).sum(-1)
+    return torch.cat([uag, alpha[..., None]], -1), torch.cat([ub, gamma[..., None]], -1)

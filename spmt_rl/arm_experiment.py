@@ -1,0 +1,149 @@
+"""The block-stacking experiment of paper section 5.2 (Figure 6) on ``SPMTLynxArm-v0``.
+
+Block ``j`` (2..6) is stacked on a tower of ``j - 1`` blocks; its goal is ``b`` above the tower's top,
+``(tower_x, tower_y, (j - 1/2) b)``. Training uses blocks 2, 4 and 5 only; the test rolls the
+learned policy out 10 times for every block 2..6 (3 is interpolation, 6 extrapolation) and reports
+
+* the distance of the block to its goal after every control step (mean and 95 % standard error),
+  both as the camera-based tracker sees it and from the simulator's ground truth;
+* the final distance (at 5 s, just before the release);
+* the successful stacks: after the release the block rests on the intact tower, within ``b / 2`` of
+  its axis and ``b / 4`` of the goal height (``info["stacked"]`` of the environment).
+
+:func:`evaluate_arm` writes ``results.json``, ``figures/distance.png`` (the Figure 6 analog) and the
+same figure to TensorBoard (``eval/distance``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["TEST_BLOCKS", "TRAIN_BLOCKS", "block_goal", "distance_figure", "evaluate_arm"]
+
+log = logging.getLogger(__name__)
+
+TRAIN_BLOCKS = (2, 4, 5)
+TEST_BLOCKS = (2, 3, 4, 5, 6)
+
+
+def block_goal(block: int, tower_xy=(0.15, -0.06), b: float | None = None) -> tuple[float, float, float]:
+    """The goal of block ``block`` (>= 2): ``b`` above a tower of ``block - 1`` blocks."""
+    from spmt_rl.envs.lynx_kinematics import BLOCK_SIZE
+
+    b = BLOCK_SIZE if b is None else b
+    if block < 2:
+        raise ValueError(f"block must be >= 2 (block 1 is the tower's base), got {block}")
+    return (float(tower_xy[0]), float(tower_xy[1]), (block - 0.5) * b)
+
+
+def _se95(x: np.ndarray) -> list[float]:
+    """95 % standard error of the mean over the rows of ``x`` (zeros for one row)."""
+    n = x.shape[0]
+    return (1.96 * x.std(0, ddof=1) / np.sqrt(n)).tolist() if n > 1 else [0.0] * x.shape[1]
+
+
+def distance_figure(t: np.ndarray, per_block: dict[str, dict], key: str, title: str):
+    """Mean distance (with 95 % standard-error bands) against time, one line per block."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.5, 3.8), dpi=100)
+    ax = fig.subplots()
+    for name, r in per_block.items():
+        m, se = np.asarray(r[f"{key}_mean"]), np.asarray(r[f"{key}_se95"])
+        style = "-" if r["trained"] else "--"
+        ax.plot(t, m, style, marker="o", ms=3, label=f"{name}{'' if r['trained'] else ' (unseen)'}")
+        ax.fill_between(t, m - se, m + se, alpha=0.2)
+    ax.set(xlabel="time [s]", ylabel="distance to target [m]", title=title, ylim=(0, None))
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def evaluate_arm(run_dir: Path, rollouts: int = 10, seed: int = 12345, agent=None, env=None) -> dict:
+    """Test the run's policy on blocks 2..6 (see the module docstring); returns the results dict."""
+    import gymnasium as gym
+
+    import spmt_rl  # noqa: F401  (registers the environments)
+    from spmt_rl.agents.spmt_pilco import SPMTPILCO
+
+    run_dir = Path(run_dir)
+    env = env or gym.make("SPMTLynxArm-v0")
+    if agent is None:
+        ckpt = run_dir / "checkpoint.pt"
+        if not ckpt.exists():
+            raise FileNotFoundError(f"no checkpoint.pt in {run_dir}")
+        agent = SPMTPILCO.load(ckpt, env, progress=False)
+    trained = {tuple(np.round(t, 6)) for t in agent.training_targets}
+    rng = np.random.default_rng(seed)
+    H = agent.config.horizon
+    per_block = {}
+    for block in TEST_BLOCKS:
+        goal = np.array(block_goal(block))
+        dist, true_dist, stacked, intact = [], [], [], []
+        for _ in range(rollouts):
+            obs, info = env.reset(seed=int(rng.integers(2**31 - 1)), options={"target": goal})
+            d, td = [info["distance"]], [info["true_distance"]]
+            for _ in range(H):
+                action, _ = agent.predict(obs)
+                obs, _, term, trunc, info = env.step(action)
+                d.append(info["distance"])
+                td.append(info["true_distance"])
+                if term or trunc:
+                    break
+            dist.append(d)
+            true_dist.append(td)
+            stacked.append(bool(info.get("stacked", False)))
+            intact.append(bool(info.get("tower_intact", True)))
+        dist, true_dist = np.array(dist), np.array(true_dist)
+        n = len(dist)
+        per_block[f"block{block}"] = {
+            "goal": goal.tolist(),
+            "trained": tuple(np.round(goal, 6)) in trained,
+            "distance_mean": dist.mean(0).tolist(),
+            "distance_se95": _se95(dist),
+            "true_distance_mean": true_dist.mean(0).tolist(),
+            "true_distance_se95": _se95(true_dist),
+            "final_distance": float(dist[:, -1].mean()),
+            "final_true_distance": float(true_dist[:, -1].mean()),
+            "stacked": int(sum(stacked)),
+            "tower_intact": int(sum(intact)),
+            "rollouts": n,
+        }
+        r = per_block[f"block{block}"]
+        log.info("block %d: final distance %.4f m (true %.4f m), stacked %d/%d", block, r["final_distance"],
+                 r["final_true_distance"], r["stacked"], n)
+    t = agent.spec.dt * np.arange(len(next(iter(per_block.values()))["distance_mean"]))
+    hist = agent.history
+    results = {
+        "run_dir": str(run_dir),
+        "trials": len(agent.rollouts),
+        "experience_s": float(sum(len(r["states"]) for r in agent.rollouts) * agent.spec.dt),
+        "training_targets": agent.training_targets.tolist(),
+        "config": {k: v for k, v in vars(agent.config).items() if k != "extra"},
+        "rollouts_per_block": rollouts,
+        "eval_seed": seed,
+        "time": t.tolist(),
+        "blocks": per_block,
+        "wall_time_s": {
+            "model_fit": float(sum(h.get("model_fit_s", 0.0) for h in hist)),
+            "policy_search": float(sum(h.get("policy_search_s", 0.0) for h in hist)),
+            "rollout": float(sum(h.get("rollout_s", 0.0) for h in hist)),
+        },
+    }
+    (run_dir / "figures").mkdir(parents=True, exist_ok=True)
+    for key, label in (("distance", "tracked"), ("true_distance", "ground truth")):
+        fig = distance_figure(t, per_block, key, f"SPMT-PILCO block stacking ({label}, {rollouts} rollouts)")
+        fig.savefig(run_dir / "figures" / f"{key}.png")
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            with SummaryWriter(str(run_dir)) as w:
+                w.add_figure(f"eval/{key}", fig, len(agent.rollouts))
+        except ImportError:  # pragma: no cover - tensorboard is a dependency
+            pass
+    (run_dir / "results.json").write_text(json.dumps(results, indent=2))
+    return results

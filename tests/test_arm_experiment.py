@@ -1,0 +1,59 @@
+"""The block-stacking experiment's plumbing (paper section 5.2): goals, preset, evaluation outputs."""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import spmt_rl  # noqa: F401
+from spmt_rl.agents.spmt_pilco import SPMTPILCO
+from spmt_rl.arm_experiment import TEST_BLOCKS, TRAIN_BLOCKS, block_goal, evaluate_arm
+from spmt_rl.cli import PRESETS
+from spmt_rl.envs.lynx_kinematics import BLOCK_SIZE
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = gym.make("SPMTLynxArm-v0")
+    yield e
+    e.close()
+
+
+def test_block_goals_are_the_environments_goals(env):
+    for j in TEST_BLOCKS:
+        obs, _ = env.reset(seed=j, options={"n_blocks": j - 1})
+        np.testing.assert_allclose(obs["desired_goal"], block_goal(j), atol=1e-12)
+    with pytest.raises(ValueError, match="block"):
+        block_goal(1)
+
+
+def test_arm_preset_is_the_papers_setting():
+    p = PRESETS["arm-stack"]
+    assert p.env_id == "SPMTLynxArm-v0" and p.policy == "affine" and p.trials == 16 and p.horizon == 10
+    assert [round(t[2] / BLOCK_SIZE - 0.5) + 1 for t in p.training_targets] == list(TRAIN_BLOCKS)
+    np.testing.assert_allclose(p.target_cov_diag, [BLOCK_SIZE**2 / 4] * 3)
+    for j in TEST_BLOCKS:  # the per-block baseline
+        b = PRESETS[f"arm-block{j}"]
+        assert b.training_targets == (block_goal(j),) and b.trials == 10
+
+
+def test_evaluate_arm_writes_results_and_figures(env, tmp_path):
+    """An untrained agent (affine, theta = 0: the arm holds its home configuration) evaluated with 2
+    rollouts per block: distances are the true geometry, per block and step, and files are written."""
+    agent = SPMTPILCO(env, [block_goal(j) for j in TRAIN_BLOCKS], np.eye(3) * BLOCK_SIZE**2 / 4, policy="affine",
+                      horizon=10, seed=0, progress=False)
+    res = evaluate_arm(tmp_path, rollouts=2, agent=agent, env=env)
+    assert set(res["blocks"]) == {f"block{j}" for j in TEST_BLOCKS}
+    for j in TEST_BLOCKS:
+        r = res["blocks"][f"block{j}"]
+        assert r["trained"] == (j in TRAIN_BLOCKS)
+        assert len(r["distance_mean"]) == 11 and r["rollouts"] == 2
+        # theta = 0 holds the home configuration (block near (0.187, 0, 0.135)): far from every goal
+        home = np.array([0.187, 0.0, 0.135])
+        assert r["final_true_distance"] == pytest.approx(np.linalg.norm(home - block_goal(j)), abs=0.03)
+        assert 0 <= r["stacked"] <= 2
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["blocks"]["block3"]["final_distance"] == res["blocks"]["block3"]["final_distance"]
+    assert (tmp_path / "figures" / "distance.png").stat().st_size > 1000
+    assert (tmp_path / "figures" / "true_distance.png").stat().st_size > 1000
