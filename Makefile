@@ -1,4 +1,5 @@
-# spmt-rl: two commands. `make install` sets up .venv; `make test` runs the default test suite.
+# spmt-rl: two commands. `make train` runs the main experiment; `make test` runs the default test suite.
+# (`make install` sets up .venv; both commands run it first when needed.)
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -27,11 +28,17 @@ lint: install
 	$(VENV)/bin/ruff check .
 
 bench: install
+	$(PY) benchmarks/bench_propagation.py
 	$(PY) benchmarks/bench_moments.py
 
-# Experiment 1 of the paper (five targets, Xi = diag(0.1^2, 0, 0, 0)); resumes if interrupted.
+# Experiment 1 of the paper (five targets, Xi = diag(0.1^2, 0, 0, 0)), then 100 test rollouts per
+# training target; resumes if interrupted.
+RUN ?= runs/cartpole-exp1-seed0
 train: install
-	$(VENV)/bin/spmt-rl train --preset cartpole-exp1 --run-dir runs/cartpole-exp1-seed0
+	$(VENV)/bin/spmt-rl train --preset cartpole-exp1 --run-dir $(RUN)
+	$(VENV)/bin/spmt-rl evaluate $(RUN) --rollouts 100
+	@echo "checkpoint, TensorBoard logs (per-trial predicted-vs-incurred cost figures): $(RUN)"
+	@echo "evaluation: $(RUN)/evaluation.json;  view with: make tensorboard"
 
 tensorboard: install
 	$(VENV)/bin/tensorboard --logdir runs

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["TEST_BLOCKS", "TRAIN_BLOCKS", "block_goal", "distance_figure", "evaluate_arm"]
+__all__ = ["TEST_BLOCKS", "TRAIN_BLOCKS", "block_goal", "block_of", "distance_figure", "evaluate_arm"]
 
 log = logging.getLogger(__name__)
 
@@ -63,8 +63,21 @@ def distance_figure(t: np.ndarray, per_block: dict[str, dict], key: str, title: 
     return fig
 
 
-def evaluate_arm(run_dir: Path, rollouts: int = 10, seed: int = 12345, agent=None, env=None) -> dict:
-    """Test the run's policy on blocks 2..6 (see the module docstring); returns the results dict."""
+def block_of(goal) -> int:
+    """The block whose goal is ``goal`` `(3,)` (inverse of :func:`block_goal`)."""
+    from spmt_rl.envs.lynx_kinematics import BLOCK_SIZE
+
+    return int(round(float(np.asarray(goal).reshape(-1)[2]) / BLOCK_SIZE + 0.5))
+
+
+def evaluate_arm(run_dir: Path, rollouts: int = 10, seed: int = 12345, agent=None, env=None,
+                 blocks: tuple[int, ...] | None = None) -> dict:
+    """Test the run's policy (see the module docstring); returns the results dict.
+
+    Args:
+        blocks: the blocks to test; default 2..6, or for a single-target run (the per-block baseline)
+            its own block only.
+    """
     import gymnasium as gym
 
     import spmt_rl  # noqa: F401  (registers the environments)
@@ -78,10 +91,12 @@ def evaluate_arm(run_dir: Path, rollouts: int = 10, seed: int = 12345, agent=Non
             raise FileNotFoundError(f"no checkpoint.pt in {run_dir}")
         agent = SPMTPILCO.load(ckpt, env, progress=False)
     trained = {tuple(np.round(t, 6)) for t in agent.training_targets}
+    if blocks is None:
+        blocks = TEST_BLOCKS if len(trained) > 1 else (block_of(agent.training_targets[0]),)
     rng = np.random.default_rng(seed)
     H = agent.config.horizon
     per_block = {}
-    for block in TEST_BLOCKS:
+    for block in blocks:
         goal = np.array(block_goal(block))
         dist, true_dist, stacked, intact = [], [], [], []
         for _ in range(rollouts):

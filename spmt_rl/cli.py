@@ -48,15 +48,16 @@ PRESETS: dict[str, Preset] = {
     ),
     "cartpole-exp1": Preset("SPMTCartPole-v0", (-1.0, -0.5, 0.0, 0.5, 1.0), (0.1**2, 0.0, 0.0, 0.0), trials=20),
     "cartpole-exp2": Preset("SPMTCartPole-v0", (-1.0, -0.5, 0.0, 0.5, 1.0), (0.0, 0.0, 0.0, 0.0), trials=20),
-    # paper section 5.2: blocks 2, 4, 5 as training targets, Xi = b^2/4 I, 16 trials of 5 s, affine, theta = 0
+    # paper section 5.2: blocks 2, 4, 5 as training targets, Xi = b^2/4 I, 16 trials of 5 s, affine, theta = 0;
+    # 150 L-BFGS iterations (with 50 the final distances were 1.1-3.1 cm instead of 1.2-2.5 cm, seed 0)
     "arm-stack": Preset(
         "SPMTLynxArm-v0", tuple(block_goal(j) for j in TRAIN_BLOCKS), (_B**2 / 4,) * 3, trials=16,
-        policy="affine", horizon=10,
+        policy="affine", horizon=10, agent_kwargs={"policy_iters": 150},
     ),
     # the baseline: one independently trained affine controller per block, 10 trials each (paper: 50 in all)
     **{
         f"arm-block{j}": Preset("SPMTLynxArm-v0", (block_goal(j),), (0.0,) * 3, trials=10, policy="affine",
-                                horizon=10)
+                                horizon=10, agent_kwargs={"policy_iters": 150})
         for j in TEST_BLOCKS
     },
     "cartpole-tiny": Preset(

@@ -8,7 +8,7 @@ import pytest
 
 import spmt_rl  # noqa: F401
 from spmt_rl.agents.spmt_pilco import SPMTPILCO
-from spmt_rl.arm_experiment import TEST_BLOCKS, TRAIN_BLOCKS, block_goal, evaluate_arm
+from spmt_rl.arm_experiment import TEST_BLOCKS, TRAIN_BLOCKS, block_goal, block_of, evaluate_arm
 from spmt_rl.cli import PRESETS
 from spmt_rl.envs.lynx_kinematics import BLOCK_SIZE
 
@@ -24,6 +24,7 @@ def test_block_goals_are_the_environments_goals(env):
     for j in TEST_BLOCKS:
         obs, _ = env.reset(seed=j, options={"n_blocks": j - 1})
         np.testing.assert_allclose(obs["desired_goal"], block_goal(j), atol=1e-12)
+        assert block_of(block_goal(j)) == j
     with pytest.raises(ValueError, match="block"):
         block_goal(1)
 
@@ -57,3 +58,10 @@ def test_evaluate_arm_writes_results_and_figures(env, tmp_path):
     assert saved["blocks"]["block3"]["final_distance"] == res["blocks"]["block3"]["final_distance"]
     assert (tmp_path / "figures" / "distance.png").stat().st_size > 1000
     assert (tmp_path / "figures" / "true_distance.png").stat().st_size > 1000
+
+
+def test_single_target_run_is_evaluated_on_its_own_block(env, tmp_path):
+    """The per-block baseline: a controller trained for one block is tested on that block only."""
+    agent = SPMTPILCO(env, [block_goal(3)], None, policy="affine", horizon=10, seed=0, progress=False)
+    res = evaluate_arm(tmp_path, rollouts=1, agent=agent, env=env)
+    assert list(res["blocks"]) == ["block3"] and res["blocks"]["block3"]["trained"]

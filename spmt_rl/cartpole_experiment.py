@@ -1,0 +1,395 @@
+"""The cart-pole generalisation experiments of paper section 5.1 (Figures 3 and 4) on ``SPMTCartPole-v0``.
+
+Three ways to swing up and balance the pole over a target cart position ``tau`` are compared:
+
+* Experiment 1: one SPMT policy trained at ``tau_i in {-1, -0.5, 0, 0.5, 1}`` with target noise
+  ``Xi = 0.1^2`` on the cart position;
+* Experiment 2: the same without target noise (``Xi = 0``);
+* Experiment 3: five independently trained single-target controllers; at test time the one whose
+  training target is nearest to the test target is applied (:func:`nearest_controller_policy`).
+
+Every policy is tested at the 31 targets :data:`TEST_TARGETS` (-1.5 to 1.5 m in steps of 0.1 m) with
+100 rollouts of 4 s each, all at once in one :class:`~spmt_rl.envs.cartpole.SPMTCartPoleVectorEnv`
+(:func:`rollout_costs`). :func:`evaluate_generalisation` reduces the incurred costs to the numbers of
+Figure 3 (mean cost per step with its 95 % standard error, per test target); :func:`figure3` and
+:func:`figure4` draw the figures, :func:`filmstrip` a strip of frames of one rollout, and
+:func:`report_table` sets the numbers beside the paper's (:data:`PAPER`).
+
+A *policy function* here is ``policy_fn(states (M, 4), targets (M,)) -> actions (M, 1)`` on numpy arrays;
+:func:`agent_policy` makes one of an :class:`~spmt_rl.agents.spmt_pilco.SPMTPILCO` agent.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "PAPER",
+    "TEST_TARGETS",
+    "agent_policy",
+    "evaluate_generalisation",
+    "figure3",
+    "figure4",
+    "filmstrip",
+    "nearest_controller_policy",
+    "report_table",
+    "rollout_costs",
+]
+
+log = logging.getLogger(__name__)
+
+PolicyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+#: The 31 test targets of Figure 3: -1.5 to 1.5 m in steps of 0.1 m.
+TEST_TARGETS = np.round(np.arange(-1.5, 1.5001, 0.1), 1)
+
+#: Expected and incurred cost per step at ``tau = -0.5`` m from the captions of Figure 4 of the paper.
+PAPER = {"exp1": (0.2399, 0.2380), "exp2": (0.2337, 0.2305), "exp3": (0.1598, 0.1419)}
+
+#: Control period of the cart-pole in s (``CartPoleParams.dt``).
+DT = 0.1
+
+
+# ----------------------------------------------------------------------------- policies
+def agent_policy(agent) -> PolicyFn:
+    """The policy function of one SPMT agent (any object with ``act(states (M, 4), targets (M, 1))``).
+
+    Args:
+        agent: e.g. an :class:`~spmt_rl.agents.spmt_pilco.SPMTPILCO`.
+
+    Returns:
+        ``policy_fn(states (M, 4), targets (M,)) -> actions (M, 1)``.
+    """
+
+    def policy_fn(states: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        targets = np.asarray(targets, dtype=np.float64).reshape(len(states), -1)
+        return np.asarray(agent.act(np.asarray(states, dtype=np.float64), targets)).reshape(len(states), -1)
+
+    return policy_fn
+
+
+def nearest_controller_policy(agents: Sequence, use_test_target: bool = False) -> PolicyFn:
+    """Experiment 3: apply, per row, the single-target controller whose training target is nearest.
+
+    Each agent must have exactly one training target (``agent.training_targets`` of shape `(1, T)`) and an
+    ``act(states (m, 4), targets (m, T)) -> (m, F)`` method. Rows are grouped per agent, so every agent is
+    called at most once per call of the policy function. Ties go to the first agent in ``agents``.
+
+    Args:
+        agents: the independently trained controllers.
+        use_test_target: pass the test target to the chosen controller as its target input. The default
+            (False) passes the controller's own training target, as a standard single-target PILCO
+            controller has no target input and always balances at the target it was trained for.
+
+    Returns:
+        ``policy_fn(states (M, 4), targets (M,)) -> actions (M, F)``.
+    """
+    agents = list(agents)
+    if not agents:
+        raise ValueError("need at least one agent")
+    own = []
+    for i, a in enumerate(agents):
+        t = np.asarray(a.training_targets, dtype=np.float64)
+        t = t.reshape(1, -1) if t.ndim < 2 else t
+        if t.shape[0] != 1:
+            raise ValueError(f"agent {i} has {t.shape[0]} training targets; Experiment 3 needs one per agent")
+        own.append(t[0])
+    own = np.stack(own)  # (A, T)
+
+    def policy_fn(states: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        states = np.asarray(states, dtype=np.float64)
+        M = len(states)
+        targets = np.asarray(targets, dtype=np.float64).reshape(M, -1)  # (M, T)
+        dist2 = ((targets[:, None, :] - own[None, :, :]) ** 2).sum(-1)  # (M, A)
+        choice = dist2.argmin(1)
+        out = None
+        for k in np.unique(choice):
+            rows = np.flatnonzero(choice == k)
+            tk = targets[rows] if use_test_target else np.broadcast_to(own[k], (len(rows), own.shape[1]))
+            u = np.asarray(agents[k].act(states[rows], np.array(tk)), dtype=np.float64).reshape(len(rows), -1)
+            if out is None:
+                out = np.zeros((M, u.shape[1]))
+            out[rows] = u
+        return out
+
+    return policy_fn
+
+
+# ----------------------------------------------------------------------------- rollouts
+def rollout_costs(
+    policy_fn: PolicyFn,
+    targets: Sequence[float] | np.ndarray,
+    rollouts: int,
+    horizon: int,
+    seed: int,
+    env_kwargs: dict[str, Any] | None = None,
+) -> np.ndarray:
+    """Incurred cost after every step of ``rollouts`` rollouts at each target, all in one vector env.
+
+    Sub-environment ``k = i * rollouts + r`` runs rollout ``r`` at ``targets[i]``; it reproduces the single
+    ``SPMTCartPole-v0`` reset with ``seed=seed + k`` and ``options={"target": targets[i]}`` (start state
+    from the env's own ``N(0, 0.1^2 I)``, observation noise included). The policy sees the (noisy)
+    observations; the costs are ``info["cost"]`` (of the true state) after steps ``1..horizon``.
+    The env's time limit is set to ``horizon``, so no autoreset happens inside the horizon.
+
+    Args:
+        policy_fn: ``(states (M, 4), targets (M,)) -> actions (M, 1)`` with ``M = len(targets) * rollouts``.
+        targets: `(T,)` target cart positions in ``[-1.5, 1.5]``.
+        rollouts: rollouts per target ``R``.
+        horizon: steps per rollout ``H``.
+        seed: base seed.
+        env_kwargs: further arguments of :class:`~spmt_rl.envs.cartpole.SPMTCartPoleVectorEnv`.
+
+    Returns:
+        costs: `(T, R, H)`.
+    """
+    from spmt_rl.envs.cartpole import SPMTCartPoleVectorEnv
+
+    targets = np.asarray(targets, dtype=np.float64).reshape(-1)
+    T, R, H = len(targets), int(rollouts), int(horizon)
+    if T == 0 or R < 1 or H < 1:
+        raise ValueError(f"need at least one target, rollout and step, got {T}, {R}, {H}")
+    kwargs = dict(env_kwargs or {})
+    kwargs["max_episode_steps"] = H  # truncation at step H at the earliest: autoreset would be step H + 1
+    venv = SPMTCartPoleVectorEnv(num_envs=T * R, **kwargs)
+    per_env_target = np.repeat(targets, R)  # (T * R,)
+    obs, _ = venv.reset(seed=int(seed), options={"target": per_env_target})
+    costs = np.empty((H, T * R))
+    for t in range(H):
+        actions = np.asarray(policy_fn(obs["observation"], per_env_target), dtype=np.float64)
+        obs, _, terminated, truncated, info = venv.step(actions.reshape(T * R, 1))
+        costs[t] = info["cost"]
+        if t < H - 1 and (np.any(terminated) or np.any(truncated)):
+            raise RuntimeError(f"a sub-environment ended after {t + 1} < {H} steps")
+    venv.close()
+    return np.ascontiguousarray(costs.T.reshape(T, R, H))
+
+
+def evaluate_generalisation(
+    policy_fn: PolicyFn,
+    targets: Sequence[float] | np.ndarray = TEST_TARGETS,
+    rollouts: int = 100,
+    horizon: int = 40,
+    seed: int = 12345,
+    last_steps: int | None = None,
+) -> dict[str, Any]:
+    """The numbers of Figure 3: cost per step of a policy at every test target.
+
+    Args:
+        policy_fn: ``(states (M, 4), targets (M,)) -> actions (M, 1)``.
+        targets: `(T,)` test targets.
+        rollouts: rollouts per target ``R`` (at least 2 for a standard error).
+        horizon: steps per rollout ``H``.
+        seed: base seed of :func:`rollout_costs`.
+        last_steps: steps of the final phase (default: the last 2 s, 20 steps; at most ``H``).
+
+    Returns:
+        A JSON-serialisable dict: ``targets`` `(T,)`, ``mean_cost_per_step`` `(T,)` (over steps and
+        rollouts), ``stderr95`` `(T,)` (``1.96 sd / sqrt(R)`` of the per-rollout mean cost per step),
+        ``mean_cost_last_2s`` `(T,)` (over the last ``last_steps`` steps and the rollouts),
+        ``cost_curve`` `(T, H)` (mean cost after each step), ``cost_curve_stderr95`` `(T, H)`, and
+        ``rollouts``, ``horizon``, ``seed``, ``last_steps``, ``dt``.
+    """
+    targets = np.asarray(targets, dtype=np.float64).reshape(-1)
+    costs = rollout_costs(policy_fn, targets, rollouts, horizon, seed)  # (T, R, H)
+    R, H = costs.shape[1:]
+    last = min(H, int(round(2.0 / DT)) if last_steps is None else int(last_steps))
+    per_rollout = costs.mean(2)  # (T, R)
+    if R > 1:
+        se = 1.96 * per_rollout.std(1, ddof=1) / np.sqrt(R)
+        curve_se = 1.96 * costs.std(1, ddof=1) / np.sqrt(R)
+    else:
+        se, curve_se = np.zeros(len(targets)), np.zeros((len(targets), H))
+    out = {
+        "targets": [float(t) for t in targets],
+        "mean_cost_per_step": per_rollout.mean(1).tolist(),
+        "stderr95": se.tolist(),
+        "mean_cost_last_2s": costs[:, :, H - last :].mean((1, 2)).tolist(),
+        "cost_curve": costs.mean(1).tolist(),
+        "cost_curve_stderr95": curve_se.tolist(),
+        "rollouts": int(R),
+        "horizon": int(H),
+        "seed": int(seed),
+        "last_steps": int(last),
+        "dt": DT,
+    }
+    for tau, m, s in zip(out["targets"], out["mean_cost_per_step"], out["stderr95"], strict=True):
+        log.debug("target %+.1f: mean cost per step %.4f ± %.4f", tau, m, s)
+    return out
+
+
+# ----------------------------------------------------------------------------- figures
+def figure3(
+    results: dict[str, Any],
+    training_targets,
+    target_sd: float | None = None,
+    title: str = "",
+    bell_height: float = 0.2,
+):
+    """Figure 3: mean cost per step against the test target, with 95 % error bars.
+
+    Bars at training targets are red, the others grey-blue. With ``target_sd``, a Gaussian
+    ``N(tau_i, target_sd^2)`` is drawn over every training target ``tau_i``, scaled to a peak of
+    ``bell_height`` (the target distributions of the training, as in the paper).
+
+    Args:
+        results: the output of :func:`evaluate_generalisation` (``targets``, ``mean_cost_per_step``,
+            ``stderr95``).
+        training_targets: `(n,)` or `(n, 1)` training targets.
+        target_sd: standard deviation of the target distribution (None: no bell curves).
+        title: axes title.
+        bell_height: peak height of the bell curves in cost units.
+
+    Returns:
+        A matplotlib ``Figure``.
+    """
+    from matplotlib.figure import Figure
+
+    tau = np.asarray(results["targets"], dtype=np.float64)
+    mean = np.asarray(results["mean_cost_per_step"], dtype=np.float64)
+    se = np.asarray(results["stderr95"], dtype=np.float64)
+    train = np.asarray(training_targets, dtype=np.float64).reshape(-1)
+    is_train = np.isclose(tau[:, None], train[None, :], atol=1e-6).any(1)
+    width = 0.8 * (np.min(np.diff(np.sort(tau))) if len(tau) > 1 else 0.1)
+
+    fig = Figure(figsize=(7, 3.8), dpi=100)
+    ax = fig.subplots()
+    colors = np.where(is_train, "tab:red", "lightsteelblue")
+    ax.bar(tau, mean, width=width, yerr=se, color=colors, edgecolor="0.3", linewidth=0.5,
+           error_kw={"elinewidth": 0.8, "capsize": 2})  # fmt: skip
+    if target_sd is not None and target_sd > 0:
+        lo, hi = min(tau.min(), train.min()) - 0.1, max(tau.max(), train.max()) + 0.1
+        grid = np.linspace(lo, hi, 400)
+        for i, ti in enumerate(train):
+            bell = bell_height * np.exp(-0.5 * ((grid - ti) / target_sd) ** 2)
+            ax.plot(grid, bell, color="tab:red", lw=1.2, alpha=0.8,
+                    label=f"N(tau_i, {target_sd:g}^2)" if i == 0 else "_bell", gid="bell")  # fmt: skip
+        ax.legend(loc="upper center", fontsize=8)
+    ax.set(xlabel="test target cart position tau [m]", ylabel="mean cost per step", title=title, ylim=(0, None))
+    fig.tight_layout()
+    return fig
+
+
+def figure4(predicted_mean, predicted_var, incurred, dt: float, title: str = ""):
+    """Figure 4: predicted expected cost per step (mean +- 1.96 sd) against the incurred cost.
+
+    Args:
+        predicted_mean: `(H,)` or `(1, H)` predicted expected cost after each step (``cost_mean``).
+        predicted_var: `(H,)` or `(1, H)` its variance (``cost_var``).
+        incurred: `(R, H)` incurred costs of ``R`` rollouts; drawn as the mean with a 95 % band across
+            the rollouts (``+- 1.96 sd``).
+        dt: control period in s.
+        title: axes title.
+
+    Returns:
+        A matplotlib ``Figure``.
+    """
+    from matplotlib.figure import Figure
+
+    mean = np.asarray(predicted_mean, dtype=np.float64).reshape(-1)
+    sd = np.sqrt(np.clip(np.asarray(predicted_var, dtype=np.float64).reshape(-1), 0, None))
+    inc = np.asarray(incurred, dtype=np.float64)
+    inc = inc[None, :] if inc.ndim == 1 else inc
+    inc_mean = inc.mean(0)
+    inc_sd = inc.std(0, ddof=1) if len(inc) > 1 else np.zeros_like(inc_mean)
+
+    fig = Figure(figsize=(6, 3.5), dpi=100)
+    ax = fig.subplots()
+    t = dt * np.arange(1, len(mean) + 1)
+    ti = dt * np.arange(1, len(inc_mean) + 1)
+    ax.fill_between(t, mean - 1.96 * sd, mean + 1.96 * sd, color="tab:blue", alpha=0.25,
+                    label="predicted 95 %")  # fmt: skip
+    ax.plot(t, mean, color="tab:blue", label="predicted expected cost")
+    ax.fill_between(ti, inc_mean - 1.96 * inc_sd, inc_mean + 1.96 * inc_sd, color="tab:red", alpha=0.2,
+                    label=f"incurred 95 % ({len(inc)} rollouts)")  # fmt: skip
+    ax.plot(ti, inc_mean, color="tab:red", ls="--", label="incurred cost (mean)")
+    ax.set(xlabel="time [s]", ylabel="cost per step", ylim=(-0.05, 1.05), title=title)
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def filmstrip(agent_or_policy_fn, target: float, seed: int, frames: int = 8, horizon: int | None = None) -> np.ndarray:
+    """Frames of one rollout at ``target``, evenly spaced over the rollout and set side by side.
+
+    Args:
+        agent_or_policy_fn: an agent (anything with ``act``) or a policy function
+            ``(states (M, 4), targets (M,)) -> actions (M, 1)``.
+        target: target cart position.
+        seed: seed of the env's reset.
+        frames: number of frames ``K`` (including the start and the final state).
+        horizon: steps (default and at most: the env's time limit, 40).
+
+    Returns:
+        `(400, K * 600, 3)` uint8 RGB image.
+    """
+    import gymnasium as gym
+
+    import spmt_rl  # noqa: F401  (registers the environments)
+
+    policy_fn = agent_policy(agent_or_policy_fn) if hasattr(agent_or_policy_fn, "act") else agent_or_policy_fn
+    if frames < 1:
+        raise ValueError(f"frames must be >= 1, got {frames}")
+    env = gym.make("SPMTCartPole-v0", render_mode="rgb_array")
+    try:
+        limit = env.spec.max_episode_steps or 40
+        H = min(int(horizon or limit), limit)  # never past the time limit
+        keep = np.round(np.linspace(0, H, frames)).astype(int)
+        obs, _ = env.reset(seed=int(seed), options={"target": float(target)})
+        shots = {0: env.render()}
+        for t in range(1, H + 1):
+            u = np.asarray(policy_fn(obs["observation"][None], np.array([float(target)])), dtype=np.float32)
+            obs, *_ = env.step(u.reshape(-1))
+            if t in keep:
+                shots[t] = env.render()
+        strip = [shots[i] for i in keep]
+    finally:
+        env.close()
+    return np.concatenate(strip, axis=1).astype(np.uint8)
+
+
+# ----------------------------------------------------------------------------- report
+def _paper_key(name: str) -> str | None:
+    n = name.lower()
+    n = n[len("cartpole-") :] if n.startswith("cartpole-") else n
+    return next((k for k in PAPER if n.startswith(k)), None)
+
+
+def report_table(rows: Sequence[dict[str, Any]]) -> str:
+    """A plain-text table of the results, with the paper's Figure 4 numbers (:data:`PAPER`) beside them.
+
+    Args:
+        rows: dicts with ``name`` and the floats ``expected_at_-0.5``, ``incurred_at_-0.5``,
+            ``mean_cost_covered`` and ``mean_cost_between`` (missing or None: ``-``). A row whose name
+            starts with ``exp1``/``exp2``/``exp3`` (optionally after ``cartpole-``) gets the paper's values.
+
+    Returns:
+        The table, one line per row under a header.
+    """
+
+    def fmt(x) -> str:
+        return "-" if x is None else f"{float(x):.4f}"
+
+    header = ("name", "expected@-0.5", "paper", "incurred@-0.5", "paper", "covered", "between")
+    lines = []
+    for r in rows:
+        key = _paper_key(str(r.get("name", "")))
+        pe, pi = PAPER[key] if key else (None, None)
+        lines.append((
+            str(r.get("name", "")), fmt(r.get("expected_at_-0.5")), fmt(pe), fmt(r.get("incurred_at_-0.5")),
+            fmt(pi), fmt(r.get("mean_cost_covered")), fmt(r.get("mean_cost_between")),
+        ))  # fmt: skip
+    widths = [max(len(h), *(len(line[j]) for line in lines)) if lines else len(h) for j, h in enumerate(header)]
+
+    def join(cells) -> str:
+        return "  ".join(
+            c.ljust(w) if j == 0 else c.rjust(w) for j, (c, w) in enumerate(zip(cells, widths, strict=True))
+        )
+
+    out = [join(header), join(["-" * w for w in widths])] + [join(line) for line in lines]
+    out.append("paper: Deisenroth & Fox, Fig. 4 captions (expected / incurred cost per step at tau = -0.5 m)")
+    return "\n".join(out)
