@@ -1,7 +1,8 @@
 """``spmt-rl`` command line: train a preset, evaluate a run.
 
     spmt-rl train --preset cartpole-exp1 [--trials N] [--seed S] [--run-dir DIR]
-    spmt-rl evaluate RUN_DIR [--rollouts N]
+    spmt-rl evaluate RUN_DIR [--rollouts N] [--generalisation]
+    spmt-rl report RUN_DIR...
 
 Only this module parses arguments; the library takes plain arguments (typed preset dataclasses).
 A run directory holds ``checkpoint.pt`` (written after every trial), TensorBoard event files and,
@@ -100,8 +101,15 @@ def train(preset: str, run_dir: Path, trials: int | None = None, seed: int = 0, 
     return agent.learn(trials or p.trials)
 
 
-def evaluate(run_dir: Path, rollouts: int = 10, seed: int = 12345) -> dict:
-    """Roll the run's policy out ``rollouts`` times at each training target; write ``evaluation.json``."""
+def evaluate(run_dir: Path, rollouts: int = 10, seed: int = 12345, generalisation: bool = False,
+             generalisation_rollouts: int = 100) -> dict:
+    """Roll the run's policy out ``rollouts`` times at each training target; write ``evaluation.json``.
+
+    For the cart-pole with ``generalisation``, also the paper's protocol (section 5.1): 100 rollouts at
+    each test target -1.5, -1.4, ..., 1.5 m, written with the Figure 3/4 analogs and a filmstrip at an
+    unseen target to ``results.json``, ``figures/`` and TensorBoard (``eval/...``). The arm has its
+    own protocol (:func:`spmt_rl.arm_experiment.evaluate_arm`).
+    """
     from spmt_rl.agents.spmt_pilco import SPMTPILCO
 
     ckpt = run_dir / "checkpoint.pt"
@@ -112,33 +120,98 @@ def evaluate(run_dir: Path, rollouts: int = 10, seed: int = 12345) -> dict:
         from spmt_rl.arm_experiment import evaluate_arm
 
         return evaluate_arm(run_dir, rollouts, seed)
+    from spmt_rl.cartpole_experiment import agent_policy, rollout_costs
+
     env = _make_env(preset["env_id"])
     agent = SPMTPILCO.load(ckpt, env, progress=False)
-    results = {}
-    rng = np.random.default_rng(seed)
+    policy = agent_policy(agent)
+    H = agent.config.horizon
     last = max(1, int(round(2.0 / agent.spec.dt)))  # the last 2 s
-    for tau in agent.training_targets:
-        costs, tail = [], []
-        for _ in range(rollouts):
-            obs, _ = env.reset(seed=int(rng.integers(2**31 - 1)), options={"target": float(tau[0])})
-            c = []
-            for _ in range(agent.config.horizon):
-                action, _ = agent.predict(obs)
-                obs, _, term, trunc, info = env.step(action)
-                c.append(info["cost"])
-                if term or trunc:
-                    break
-            costs.append(np.mean(c))
-            tail.append(np.mean(c[-last:]))
-        costs, tail = np.array(costs), np.array(tail)
-        results[f"{tau[0]:+.2f}"] = {
-            "mean_cost_per_step": float(costs.mean()),
-            "stderr95": float(1.96 * costs.std(ddof=1) / np.sqrt(len(costs))) if len(costs) > 1 else None,
-            "mean_cost_per_step_last_2s": float(tail.mean()),
+    taus = agent.training_targets[:, 0]
+    costs = rollout_costs(policy, taus, rollouts, H, seed)  # (T, R, H)
+    results = {}
+    for tau, c in zip(taus, costs, strict=True):
+        per = c.mean(1)
+        results[f"{tau:+.2f}"] = {
+            "mean_cost_per_step": float(per.mean()),
+            "stderr95": float(1.96 * per.std(ddof=1) / np.sqrt(len(per))) if len(per) > 1 else None,
+            "mean_cost_per_step_last_2s": float(c[:, -last:].mean()),
         }
-    out = {"run_dir": str(run_dir), "rollouts_per_target": rollouts, "targets": results}
+    out = {"run_dir": str(run_dir), "rollouts_per_target": rollouts, "seed": seed, "targets": results}
     (run_dir / "evaluation.json").write_text(json.dumps(out, indent=2))
+    if generalisation:
+        out["generalisation"] = _generalisation(run_dir, agent, policy, preset, generalisation_rollouts, seed)
     return out
+
+
+def _generalisation(run_dir: Path, agent, policy, preset: dict, rollouts: int, seed: int) -> dict:
+    """The paper's test protocol for one cart-pole run; writes results.json and figures/."""
+    from spmt_rl.cartpole_experiment import (
+        TEST_TARGETS,
+        evaluate_generalisation,
+        figure3,
+        figure4,
+        filmstrip,
+        rollout_costs,
+    )
+
+    H = agent.config.horizon
+    taus = agent.training_targets[:, 0]
+    gen = evaluate_generalisation(policy, TEST_TARGETS, rollouts, H, seed)
+    tt = np.asarray(gen["targets"])
+    cost = np.asarray(gen["mean_cost_per_step"])
+    covered = np.abs(tt) <= 1.2 + 1e-9
+    between = (tt > taus.min()) & (tt < taus.max()) & ~np.isclose(tt[:, None], taus[None]).any(1)
+    pred = agent.predict_trajectory(-0.5)
+    incurred = rollout_costs(policy, [-0.5], rollouts, H, seed + 10**6)[0]  # (R, H)
+    xi = np.asarray(agent.config.target_cov)
+    sd = float(np.sqrt(xi[0, 0])) if xi[0, 0] > 0 else None
+    hist = agent.history
+    res = {
+        "name": f"{preset['name']}-seed{agent.config.seed}", "preset": preset["name"], "seed": agent.config.seed,
+        "trials": len(agent.rollouts),
+        "experience_s": float(sum(len(r["states"]) for r in agent.rollouts) * agent.spec.dt),
+        "training_targets": taus.tolist(), "target_cov": agent.config.target_cov,
+        "expected_at_-0.5": float(pred["cost_mean"][0].mean()), "incurred_at_-0.5": float(incurred.mean()),
+        "mean_cost_covered": float(cost[covered].mean()), "mean_cost_between": float(cost[between].mean()),
+        "max_cost_covered": float(cost[covered].max()),
+        "wall_time_s": {k: float(sum(h.get(f"{k}_s", 0.0) for h in hist)) for k in ("model_fit", "policy_search",
+                                                                                     "rollout")},
+        "generalisation": gen,
+    }  # fmt: skip
+    figs = run_dir / "figures"
+    figs.mkdir(parents=True, exist_ok=True)
+    f3 = figure3(gen, taus, target_sd=sd, title=f"{res['name']}: cost per step at the test targets")
+    f4 = figure4(pred["cost_mean"][0], pred["cost_var"][0], incurred, agent.spec.dt,
+                 title=f"{res['name']}: predicted vs incurred cost at tau = -0.5 m")  # fmt: skip
+    unseen = 0.3
+    strip = filmstrip(agent, unseen, seed)
+    f3.savefig(figs / "figure3.png")
+    f4.savefig(figs / "figure4.png")
+    import cv2
+
+    cv2.imwrite(str(figs / f"filmstrip_tau{unseen:+.1f}.png"), cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
+    from torch.utils.tensorboard import SummaryWriter
+
+    with SummaryWriter(str(run_dir)) as w:
+        w.add_figure("eval/figure3", f3, len(agent.rollouts))
+        w.add_figure("eval/figure4", f4, len(agent.rollouts))
+        w.add_image("eval/filmstrip", strip, len(agent.rollouts), dataformats="HWC")
+    (run_dir / "results.json").write_text(json.dumps(res, indent=2))
+    return res
+
+
+def report(run_dirs: list[Path]) -> str:
+    """The table of several runs' ``results.json`` beside the paper's numbers."""
+    from spmt_rl.cartpole_experiment import report_table
+
+    rows = []
+    for d in run_dirs:
+        f = Path(d) / "results.json"
+        if not f.exists():
+            raise FileNotFoundError(f"{f} not found: run `spmt-rl evaluate {d} --generalisation` first")
+        rows.append(json.loads(f.read_text()))
+    return report_table(rows)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -155,6 +228,10 @@ def main(argv: list[str] | None = None) -> int:
     e = sub.add_parser("evaluate", help="evaluate a run's policy at its training targets")
     e.add_argument("run_dir", type=Path)
     e.add_argument("--rollouts", type=int, default=10)
+    e.add_argument("--generalisation", action="store_true",
+                   help="cart-pole: also the paper's protocol (100 rollouts at -1.5, -1.4, ..., 1.5 m), figures")
+    r = sub.add_parser("report", help="cart-pole runs' results beside the paper's numbers")
+    r.add_argument("run_dirs", type=Path, nargs="+")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     if args.command == "train":
@@ -168,8 +245,15 @@ def main(argv: list[str] | None = None) -> int:
         last = agent.history[-1]
         log.info("done: %d trials, last cost sum %.3f", len(agent.history), last["cost_sum"])
         log.info("logs and checkpoint in %s (tensorboard --logdir %s)", run_dir, run_dir)
+    elif args.command == "report":
+        sys.stdout.write(report(args.run_dirs) + "\n")
     else:
-        out = evaluate(args.run_dir, args.rollouts)
+        out = evaluate(args.run_dir, args.rollouts, generalisation=args.generalisation)
+        if "generalisation" in out:
+            g = out["generalisation"]
+            log.info("test targets in [-1.2, 1.2]: mean cost per step %.4f (max %.4f); between training targets "
+                     "%.4f; at -0.5: expected %.4f, incurred %.4f", g["mean_cost_covered"], g["max_cost_covered"],
+                     g["mean_cost_between"], g["expected_at_-0.5"], g["incurred_at_-0.5"])
         for tau, r in out.get("targets", {}).items():
             log.info(
                 "target %s: mean cost per step %.4f ± %s (95%%), last 2 s %.4f",

@@ -344,6 +344,18 @@ def test_cli_train_evaluate_and_resume(tmp_path):
     assert main(["evaluate", str(run), "--rollouts", "2"]) == 0
     out = json.loads((run / "evaluation.json").read_text())
     assert set(out["targets"]) == {"-0.50", "+0.50"}
+    assert all(0 <= r["mean_cost_per_step"] <= 1 for r in out["targets"].values())
+    # the paper's protocol: 31 test targets, figures, results.json, and the report beside the paper
+    assert main(["evaluate", str(run), "--rollouts", "2", "--generalisation"]) == 0
+    res = json.loads((run / "results.json").read_text())
+    assert len(res["generalisation"]["mean_cost_per_step"]) == 31 and res["trials"] == 2
+    assert 0 <= res["mean_cost_covered"] <= res["max_cost_covered"] <= 1
+    for name in ("figure3.png", "figure4.png", "filmstrip_tau+0.3.png"):
+        assert (run / "figures" / name).stat().st_size > 1000
+    from spmt_rl.cli import report
+
+    table = report([run])
+    assert res["name"] in table and "0.2399" not in table  # a tiny preset has no paper numbers
     assert main(["train", "--preset", "cartpole-tiny", "--run-dir", str(run), "--trials", "3", "--no-progress"]) == 0
     assert len(SPMTPILCO.load(run / "checkpoint.pt", gym.make("SPMTCartPole-v0")).rollouts) == 3
 
