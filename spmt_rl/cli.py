@@ -39,6 +39,9 @@ class Preset:
     policy: str = "rbf"
     horizon: int = 40
     agent_kwargs: dict = field(default_factory=dict)
+    #: one single-target agent per training target (paper's Experiment 3), ``trials`` each, tested with
+    #: the controller of the nearest training target
+    independent: bool = False
 
 
 PRESETS: dict[str, Preset] = {
@@ -49,6 +52,11 @@ PRESETS: dict[str, Preset] = {
     ),
     "cartpole-exp1": Preset("SPMTCartPole-v0", (-1.0, -0.5, 0.0, 0.5, 1.0), (0.1**2, 0.0, 0.0, 0.0), trials=20),
     "cartpole-exp2": Preset("SPMTCartPole-v0", (-1.0, -0.5, 0.0, 0.5, 1.0), (0.0, 0.0, 0.0, 0.0), trials=20),
+    # five independent single-target controllers, 10 trials each (the single-target search settings)
+    "cartpole-exp3": Preset(
+        "SPMTCartPole-v0", (-1.0, -0.5, 0.0, 0.5, 1.0), (0.0, 0.0, 0.0, 0.0), trials=10,
+        agent_kwargs={"policy_iters": 150}, independent=True,
+    ),
     # paper section 5.2: blocks 2, 4, 5 as training targets, Xi = b^2/4 I, 16 trials of 5 s, affine, theta = 0;
     # 150 L-BFGS iterations (with 50 the final distances were 1.1-3.1 cm instead of 1.2-2.5 cm, seed 0)
     "arm-stack": Preset(
@@ -64,6 +72,10 @@ PRESETS: dict[str, Preset] = {
     "cartpole-tiny": Preset(
         "SPMTCartPole-v0", (-0.5, 0.5), (0.0, 0.0, 0.0, 0.0), trials=3, horizon=10,
         agent_kwargs={"num_basis": 10, "policy_iters": 5, "gp_iters": 30},
+    ),
+    "cartpole-tiny-independent": Preset(
+        "SPMTCartPole-v0", (-0.5, 0.5), (0.0, 0.0, 0.0, 0.0), trials=2, horizon=10,
+        agent_kwargs={"num_basis": 10, "policy_iters": 5, "gp_iters": 30}, independent=True,
     ),  # fmt: skip
 }
 
@@ -78,13 +90,33 @@ def _make_env(env_id: str, **kwargs):
 
 def train(preset: str, run_dir: Path, trials: int | None = None, seed: int = 0, progress: bool = True,
           **overrides):
-    """Train (or resume) a preset in ``run_dir``; returns the agent. ``overrides``: :class:`AgentConfig`
-    fields that replace the preset's (new runs only; a resumed run keeps its saved configuration)."""
-    from spmt_rl.agents.spmt_pilco import SPMTPILCO
-
+    """Train (or resume) a preset in ``run_dir``; returns the agent (the last one for ``independent`` presets,
+    whose agents live in ``run_dir/target<tau>``). ``overrides``: :class:`AgentConfig` fields that replace the
+    preset's (new runs only; a resumed run keeps its saved configuration)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
     p = PRESETS[preset]
+    run_dir.mkdir(parents=True, exist_ok=True)
+    info = {"name": preset, **asdict(replace(p)), "overrides": overrides}
+    if not (run_dir / "preset.json").exists():
+        (run_dir / "preset.json").write_text(json.dumps(info, indent=2))
+    if not p.independent:
+        return _train_one(p, run_dir, list(p.training_targets), trials or p.trials, seed, progress, overrides)
+    agent = None
+    for i, tau in enumerate(p.training_targets):
+        sub = _sub_run(run_dir, tau)
+        log.info("independent controller %d/%d: target %s in %s", i + 1, len(p.training_targets), tau, sub)
+        agent = _train_one(p, sub, [tau], trials or p.trials, seed + i, progress, overrides)
+    return agent
+
+
+def _sub_run(run_dir: Path, tau) -> Path:
+    return run_dir / f"target{float(np.asarray(tau).reshape(-1)[0]):+.2f}"
+
+
+def _train_one(p: Preset, run_dir: Path, targets: list, trials: int, seed: int, progress: bool, overrides: dict):
+    from spmt_rl.agents.spmt_pilco import SPMTPILCO
+
     env = _make_env(p.env_id)
     ckpt = run_dir / "checkpoint.pt"
     if ckpt.exists():
@@ -92,13 +124,20 @@ def train(preset: str, run_dir: Path, trials: int | None = None, seed: int = 0, 
         agent = SPMTPILCO.load(ckpt, env, log_dir=run_dir, progress=progress)
     else:
         agent = SPMTPILCO(
-            env, list(p.training_targets), np.diag(p.target_cov_diag), policy=p.policy, horizon=p.horizon,
+            env, targets, np.diag(p.target_cov_diag), policy=p.policy, horizon=p.horizon,
             seed=seed, log_dir=run_dir, progress=progress, **{**p.agent_kwargs, **overrides},
         )  # fmt: skip
-        run_dir.mkdir(parents=True, exist_ok=True)
-        info = {"name": preset, **asdict(replace(p)), "overrides": overrides}
-        (run_dir / "preset.json").write_text(json.dumps(info, indent=2))
-    return agent.learn(trials or p.trials)
+    return agent.learn(trials)
+
+
+def _load_agents(run_dir: Path, preset: dict, env) -> list:
+    from spmt_rl.agents.spmt_pilco import SPMTPILCO
+
+    dirs = [_sub_run(run_dir, t) for t in preset["training_targets"]] if preset.get("independent") else [run_dir]
+    for d in dirs:
+        if not (d / "checkpoint.pt").exists():
+            raise FileNotFoundError(f"no checkpoint.pt in {d}")
+    return [SPMTPILCO.load(d / "checkpoint.pt", env, progress=False) for d in dirs]
 
 
 def evaluate(run_dir: Path, rollouts: int = 10, seed: int = 12345, generalisation: bool = False,
@@ -110,24 +149,22 @@ def evaluate(run_dir: Path, rollouts: int = 10, seed: int = 12345, generalisatio
     unseen target to ``results.json``, ``figures/`` and TensorBoard (``eval/...``). The arm has its
     own protocol (:func:`spmt_rl.arm_experiment.evaluate_arm`).
     """
-    from spmt_rl.agents.spmt_pilco import SPMTPILCO
-
-    ckpt = run_dir / "checkpoint.pt"
-    if not ckpt.exists():
-        raise FileNotFoundError(f"no checkpoint.pt in {run_dir}")
+    if not (run_dir / "preset.json").exists():
+        raise FileNotFoundError(f"no preset.json in {run_dir} (not a run directory of `spmt-rl train`)")
     preset = json.loads((run_dir / "preset.json").read_text())
     if preset["env_id"] == "SPMTLynxArm-v0":
         from spmt_rl.arm_experiment import evaluate_arm
 
         return evaluate_arm(run_dir, rollouts, seed)
-    from spmt_rl.cartpole_experiment import agent_policy, rollout_costs
+    from spmt_rl.cartpole_experiment import agent_policy, nearest_controller_policy, rollout_costs
 
     env = _make_env(preset["env_id"])
-    agent = SPMTPILCO.load(ckpt, env, progress=False)
-    policy = agent_policy(agent)
+    agents = _load_agents(run_dir, preset, env)
+    policy = nearest_controller_policy(agents) if preset.get("independent") else agent_policy(agents[0])
+    agent = agents[0]
     H = agent.config.horizon
     last = max(1, int(round(2.0 / agent.spec.dt)))  # the last 2 s
-    taus = agent.training_targets[:, 0]
+    taus = np.concatenate([a.training_targets[:, 0] for a in agents])
     costs = rollout_costs(policy, taus, rollouts, H, seed)  # (T, R, H)
     results = {}
     for tau, c in zip(taus, costs, strict=True):
@@ -140,12 +177,13 @@ def evaluate(run_dir: Path, rollouts: int = 10, seed: int = 12345, generalisatio
     out = {"run_dir": str(run_dir), "rollouts_per_target": rollouts, "seed": seed, "targets": results}
     (run_dir / "evaluation.json").write_text(json.dumps(out, indent=2))
     if generalisation:
-        out["generalisation"] = _generalisation(run_dir, agent, policy, preset, generalisation_rollouts, seed)
+        out["generalisation"] = _generalisation(run_dir, agents, policy, preset, generalisation_rollouts, seed)
     return out
 
 
-def _generalisation(run_dir: Path, agent, policy, preset: dict, rollouts: int, seed: int) -> dict:
-    """The paper's test protocol for one cart-pole run; writes results.json and figures/."""
+def _generalisation(run_dir: Path, agents: list, policy, preset: dict, rollouts: int, seed: int) -> dict:
+    """The paper's test protocol for one cart-pole run (one SPMT agent, or the independent controllers);
+    writes results.json and figures/."""
     from spmt_rl.cartpole_experiment import (
         TEST_TARGETS,
         evaluate_generalisation,
@@ -155,22 +193,24 @@ def _generalisation(run_dir: Path, agent, policy, preset: dict, rollouts: int, s
         rollout_costs,
     )
 
+    agent = agents[0]
     H = agent.config.horizon
-    taus = agent.training_targets[:, 0]
+    taus = np.concatenate([a.training_targets[:, 0] for a in agents])
     gen = evaluate_generalisation(policy, TEST_TARGETS, rollouts, H, seed)
     tt = np.asarray(gen["targets"])
     cost = np.asarray(gen["mean_cost_per_step"])
     covered = np.abs(tt) <= 1.2 + 1e-9
     between = (tt > taus.min()) & (tt < taus.max()) & ~np.isclose(tt[:, None], taus[None]).any(1)
-    pred = agent.predict_trajectory(-0.5)
+    near = agents[int(np.argmin(np.abs(taus + 0.5)))] if len(agents) > 1 else agent  # Exp. 3: the -0.5 controller
+    pred = near.predict_trajectory(-0.5)
     incurred = rollout_costs(policy, [-0.5], rollouts, H, seed + 10**6)[0]  # (R, H)
     xi = np.asarray(agent.config.target_cov)
     sd = float(np.sqrt(xi[0, 0])) if xi[0, 0] > 0 else None
-    hist = agent.history
+    hist = [h for a in agents for h in a.history]
     res = {
         "name": f"{preset['name']}-seed{agent.config.seed}", "preset": preset["name"], "seed": agent.config.seed,
-        "trials": len(agent.rollouts),
-        "experience_s": float(sum(len(r["states"]) for r in agent.rollouts) * agent.spec.dt),
+        "trials": sum(len(a.rollouts) for a in agents),
+        "experience_s": float(sum(len(r["states"]) for a in agents for r in a.rollouts) * agent.spec.dt),
         "training_targets": taus.tolist(), "target_cov": agent.config.target_cov,
         "expected_at_-0.5": float(pred["cost_mean"][0].mean()), "incurred_at_-0.5": float(incurred.mean()),
         "mean_cost_covered": float(cost[covered].mean()), "mean_cost_between": float(cost[between].mean()),
@@ -185,7 +225,7 @@ def _generalisation(run_dir: Path, agent, policy, preset: dict, rollouts: int, s
     f4 = figure4(pred["cost_mean"][0], pred["cost_var"][0], incurred, agent.spec.dt,
                  title=f"{res['name']}: predicted vs incurred cost at tau = -0.5 m")  # fmt: skip
     unseen = 0.3
-    strip = filmstrip(agent, unseen, seed)
+    strip = filmstrip(policy, unseen, seed)
     f3.savefig(figs / "figure3.png")
     f4.savefig(figs / "figure4.png")
     import cv2
@@ -194,9 +234,9 @@ def _generalisation(run_dir: Path, agent, policy, preset: dict, rollouts: int, s
     from torch.utils.tensorboard import SummaryWriter
 
     with SummaryWriter(str(run_dir)) as w:
-        w.add_figure("eval/figure3", f3, len(agent.rollouts))
-        w.add_figure("eval/figure4", f4, len(agent.rollouts))
-        w.add_image("eval/filmstrip", strip, len(agent.rollouts), dataformats="HWC")
+        w.add_figure("eval/figure3", f3, res["trials"])
+        w.add_figure("eval/figure4", f4, res["trials"])
+        w.add_image("eval/filmstrip", strip, res["trials"], dataformats="HWC")
     (run_dir / "results.json").write_text(json.dumps(res, indent=2))
     return res
 

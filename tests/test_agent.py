@@ -429,3 +429,25 @@ def test_fast_step_equals_composition_of_public_transforms(cartpole_gp, kind):
     for t in range(3):
         m, S = _reference_step(prop, m, S, xi)
         torch.testing.assert_close(traj.cost_means[:, t], ref_cost(m, S)[0], rtol=1e-9, atol=1e-12)
+
+
+def test_cli_independent_controllers_nearest_target(tmp_path):
+    """Experiment 3's plumbing: one single-target agent per training target in its own sub-run, each
+    resumable, tested with the controller of the nearest training target."""
+    import json
+
+    from spmt_rl.cli import main
+
+    run = tmp_path / "exp3"
+    argv = ["train", "--preset", "cartpole-tiny-independent", "--run-dir", str(run), "--no-progress"]
+    assert main(argv) == 0
+    subs = sorted(p.name for p in run.iterdir() if p.is_dir())
+    assert subs == ["target+0.50", "target-0.50"]
+    env = gym.make("SPMTCartPole-v0")
+    for name, tau in (("target-0.50", -0.5), ("target+0.50", 0.5)):
+        a = SPMTPILCO.load(run / name / "checkpoint.pt", env)
+        assert a.training_targets.tolist() == [[tau]] and len(a.rollouts) == 2
+    assert main(["evaluate", str(run), "--rollouts", "2", "--generalisation"]) == 0
+    res = json.loads((run / "results.json").read_text())
+    assert res["trials"] == 4 and res["training_targets"] == [-0.5, 0.5]
+    assert set(json.loads((run / "evaluation.json").read_text())["targets"]) == {"-0.50", "+0.50"}
