@@ -255,7 +255,9 @@ class SPMTPILCO:
     def optimize_policy(self, max_iter: int | None = None) -> dict[str, Any]:
         """Minimise the objective over the policy parameters with L-BFGS (strong Wolfe).
 
-        A non-finite loss or gradient restores the best parameters seen and ends the search with a warning.
+        A non-finite loss or gradient, or a failed factorisation in the prediction (a line-search trial
+        point far outside the sensible range), restores the best parameters seen and ends the search
+        with a warning.
         """
         prop = self._propagator()
         params = [p for p in self.policy.parameters() if p.requires_grad]
@@ -277,11 +279,14 @@ class SPMTPILCO:
 
         def closure():
             opt.zero_grad()
-            loss, _ = self.objective(prop)
             best["evals"] += 1
-            if not torch.isfinite(loss):
-                raise _Stop(f"non-finite objective {loss.item()}")
-            loss.backward()
+            try:
+                loss, _ = self.objective(prop)
+                if not torch.isfinite(loss):
+                    raise _Stop(f"non-finite objective {loss.item()}")
+                loss.backward()
+            except torch.linalg.LinAlgError as e:  # e.g. a covariance no longer PD at an extreme trial point
+                raise _Stop(f"linear algebra failed in the prediction ({e})") from None
             if not all(torch.isfinite(p.grad).all() for p in params):
                 raise _Stop("non-finite gradient")
             if loss.item() < best["loss"]:

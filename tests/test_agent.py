@@ -308,6 +308,28 @@ def test_non_finite_objective_restores_parameters(learned, monkeypatch):
         torch.testing.assert_close(p.detach(), q)
 
 
+def test_failed_factorisation_in_search_restores_parameters(learned, monkeypatch):
+    """A line-search trial point whose prediction breaks a Cholesky ends the search cleanly (seen on the
+    arm: an exploding affine policy), like a non-finite objective."""
+    agent, _ = learned
+    before = [p.detach().clone() for p in agent.policy.parameters()]
+    calls = {"n": 0}
+    original = SPMTPILCO.objective
+
+    def breaking(self, prop=None):
+        calls["n"] += 1
+        if calls["n"] > 1:
+            torch.linalg.cholesky(-torch.eye(2, dtype=DT))
+        return original(self, prop)
+
+    monkeypatch.setattr(SPMTPILCO, "objective", breaking)
+    with pytest.warns(RuntimeWarning, match="linear algebra failed"):
+        out = agent.optimize_policy(max_iter=3)
+    assert out["evaluations"] == 2
+    for p, q in zip(agent.policy.parameters(), before, strict=True):
+        torch.testing.assert_close(p.detach(), q)
+
+
 @pytest.mark.parametrize(
     "kw, err, match",
     [

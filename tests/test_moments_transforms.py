@@ -182,3 +182,33 @@ def test_cross_cov_without_index_and_batched_join():
     assert jm.shape == (5, 5) and jc.shape == (5, 5, 5)
     torch.testing.assert_close(jc[:, 3:, 3:], V)
     torch.testing.assert_close(jc[:, :3, 3:], S @ A.T)
+
+
+@pytest.mark.parametrize("var", [1e3, 1e5])
+def test_huge_angle_variances_give_the_uniform_limits(var):
+    """Angles with variances far past exp's range (an exploding policy in a line search): the moments
+    tend to those of a uniform angle (sin, cos: mean 0, variance 1/2, uncorrelated) and stay finite,
+    gradients included; the plain ``exp(-S_ii/2) ... expm1(S_ij)`` form gives 0 * inf = NaN here."""
+    r = torch.tensor([[1.0, 0.9], [0.9, 1.0]], dtype=F64)  # strongly correlated angles
+    cov = (var * r).requires_grad_()
+    mean = torch.tensor([0.3, -1.2], dtype=F64, requires_grad=True)
+    M, V, C = trig_moments(mean, cov, [0, 1])
+    Ms, Vs, _ = sin_moments(mean, cov, [0, 1], 10.0)
+    torch.testing.assert_close(M, torch.zeros(4, dtype=F64), atol=1e-12, rtol=0)
+    # var(sin x) = (1 - e^{-2S}) / 2, var(cos x) = (1 + e^{-2S} cos 2m) / 2 -> 1/2; cross terms decay like
+    # exp(-(S_ii + S_jj - 2 S_ij) / 2) = exp(-0.1 var) -> 0
+    torch.testing.assert_close(torch.diagonal(V), torch.full((4,), 0.5, dtype=F64), atol=1e-12, rtol=0)
+    torch.testing.assert_close(V - torch.diag(torch.diagonal(V)), torch.zeros(4, 4, dtype=F64), atol=1e-12, rtol=0)
+    torch.testing.assert_close(Vs, 50.0 * torch.eye(2, dtype=F64), atol=1e-10, rtol=0)
+    grads = torch.autograd.grad(M.sum() + V.sum() + C.sum() + Vs.sum(), (mean, cov))
+    assert all(bool(torch.isfinite(g).all()) for g in grads)
+
+
+def test_cost_variance_far_from_the_target_is_finite():
+    """E[c] -> 1 far away: ``log g2 - 2 log g1 ~ 0.17 |x - z|^2`` (here ~1700) overflows ``exp`` in the
+    form ``g1^2 expm1(log g2 - 2 log g1)``, which gave 0 * inf = NaN."""
+    w = torch.eye(2, dtype=F64)
+    mean = torch.tensor([100.0, 0.0], dtype=F64)
+    cov = torch.diag(torch.tensor([0.7, 1e-3], dtype=F64))
+    ec, vc, _ = saturating_cost(mean, cov, torch.zeros(2, dtype=F64), w)
+    assert torch.isfinite(vc) and 0 <= vc.item() < 1e-8 and ec.item() == pytest.approx(1.0)

@@ -50,22 +50,33 @@ def _scale(scale: float | Tensor | None, k: int, repeat: int, like: Tensor, vali
 def _angle_stats(mi: Tensor, sii: Tensor):
     """Building blocks for the moments of ``sin``/``cos`` of angles ``~ N(mi (..., K), sii (..., K, K))``.
 
-    Returns ``e = exp(-S_ii / 2) (..., K)``, ``half_e0 = e_i e_j / 2``, ``ep = expm1(S_ij)``,
-    ``em = expm1(-S_ij)``, ``dm = m_i - m_j`` and ``sm = m_i + m_j`` (all ``(..., K, K)``).
+    Returns ``e = exp(-S_ii / 2) (..., K)``, ``hp = e_i e_j expm1(S_ij) / 2``, ``hm = e_i e_j expm1(-S_ij) / 2``,
+    ``dm = m_i - m_j`` and ``sm = m_i + m_j`` (all ``(..., K, K)``).
+
+    ``hp`` and ``hm`` are formed without overflow for any variance: with ``a = (S_ii + S_jj) / 2 >= |S_ij|``
+    (PSD), ``p = max(S_ij, 0)`` and ``n = min(S_ij, 0)``,
+    ``e_i e_j expm1(S_ij) = exp(p - a) (-expm1(-p)) + exp(-a) expm1(n)``, where no exponent is positive
+    (the plain product ``exp(-a) * expm1(S_ij)`` is ``0 * inf`` once ``S_ij > 709``, e.g. for an exploding
+    policy in a line search). At ``S = 0`` both are exactly zero.
     """
-    e = torch.exp(-0.5 * torch.diagonal(sii, dim1=-2, dim2=-1))
-    half_e0 = 0.5 * e[..., :, None] * e[..., None, :]
+    dg = torch.diagonal(sii, dim1=-2, dim2=-1)
+    e = torch.exp(-0.5 * dg)
+    a = 0.5 * (dg[..., :, None] + dg[..., None, :])
+    p, n = sii.clamp_min(0), sii.clamp_max(0)
+    ea = torch.exp(-a)
+    hp = 0.5 * (torch.exp(p - a) * -torch.expm1(-p) + ea * torch.expm1(n))
+    hm = 0.5 * (torch.exp(-n - a) * -torch.expm1(n) + ea * torch.expm1(-p))
     dm = mi[..., :, None] - mi[..., None, :]
     sm = mi[..., :, None] + mi[..., None, :]
-    return e, half_e0, torch.expm1(sii), torch.expm1(-sii), dm, sm
+    return e, hp, hm, dm, sm
 
 
 def sin_core(mi: Tensor, sii: Tensor, sc: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """``y = sc * sin(a)`` for ``a ~ N(mi (..., K), sii (..., K, K))``: ``M``, ``V`` and the
     diagonal ``(..., K)`` of the solved cross ``E[dy/da]`` (no checks; the kernel of :func:`sin_moments`)."""
-    e, half_e0, ep, em, dm, sm = _angle_stats(mi, sii)
+    e, hp, hm, dm, sm = _angle_stats(mi, sii)
     mu = sc * e * torch.sin(mi)
-    var = (sc[:, None] * sc[None, :]) * half_e0 * (ep * torch.cos(dm) - em * torch.cos(sm))
+    var = (sc[:, None] * sc[None, :]) * (hp * torch.cos(dm) - hm * torch.cos(sm))
     return mu, var, sc * e * torch.cos(mi)
 
 
@@ -73,12 +84,12 @@ def trig_core(mi: Tensor, sii: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """``y = [sin a_1, cos a_1, ...]`` for ``a ~ N(mi (..., K), sii (..., K, K))``: ``M (..., 2K)``,
     ``V (..., 2K, 2K)`` and ``jac (..., 2K)``, the nonzero entries of the solved cross ``E[dy/da]``
     (``y_2k`` and ``y_2k+1`` depend on ``a_k`` only). No checks; the kernel of :func:`trig_moments`."""
-    e, half_e0, ep, em, dm, sm = _angle_stats(mi, sii)
+    e, hp, hm, dm, sm = _angle_stats(mi, sii)
     cd, cs_, sd, ss = torch.cos(dm), torch.cos(sm), torch.sin(dm), torch.sin(sm)
-    v_ss = half_e0 * (ep * cd - em * cs_)
-    v_cc = half_e0 * (ep * cd + em * cs_)
-    v_sc = half_e0 * (em * ss + ep * sd)  # cov[sin x_i, cos x_j]
-    v_cs = half_e0 * (em * ss - ep * sd)  # cov[cos x_i, sin x_j]
+    v_ss = hp * cd - hm * cs_
+    v_cc = hp * cd + hm * cs_
+    v_sc = hm * ss + hp * sd  # cov[sin x_i, cos x_j]
+    v_cs = hm * ss - hp * sd  # cov[cos x_i, sin x_j]
     # blocks[..., i, u, j, v] = cov[out(i, u), out(j, v)], u, v = 0 (sin) / 1 (cos)
     blocks = torch.stack([torch.stack([v_ss, v_sc], -1), torch.stack([v_cs, v_cc], -1)], -3)
     batch, k = mi.shape[:-1], mi.shape[-1]
@@ -196,7 +207,8 @@ def _saturating_core(mean: Tensor, cov: Tensor, target: Tensor, weight: Tensor, 
     log_g = -0.5 * logdet - 0.5 * c[..., 0, 0] * (delta * wy).sum((-2, -1))
     log_g1, log_g2 = log_g[0], log_g[1]
     g1 = torch.exp(log_g1)
-    variance = torch.exp(2 * log_g1) * torch.expm1(log_g2 - 2 * log_g1)
+    # g2 - g1^2 with g2 >= g1^2 (Jensen): no overflow and exactly zero at S = 0
+    variance = torch.exp(log_g2) * -torch.expm1((2 * log_g1 - log_g2).clamp_max(0))
     cs = g1[..., None] * wy[0, ..., 0]
     cross = cs if solved_cross else (cov @ cs[..., None])[..., 0]
     return 1 - g1, variance, cross
