@@ -11,7 +11,9 @@ inducing inputs, so the moment matching runs on 300 support points), ``{1, 5}`` 
 affine or RBF (100 basis functions). The first row (N = 200, 1 target, affine) is the anchor of
 issue 9: the original MATLAB PILCO under GNU Octave takes 0.62 s there on this machine type.
 
-Per case: median wall time of J + dJ over ``--repeats`` evaluations (after one warm-up), the
+Per case: median and minimum wall time of J + dJ over ``--repeats`` evaluations (after one warm-up),
+the minimum process CPU time of one evaluation (all threads; on a shared virtual machine this is less
+disturbed by other tenants than the wall time, and with ``--threads 1`` it compares versions fairly), the
 peak memory of one evaluation (tracemalloc cannot see torch's allocations, so: ``VmHWM`` of this
 process after resetting it through ``/proc/self/clear_refs``, glibc's mmap threshold pinned low so
 freed tensors go back to the OS), and the bound. The bound: the float64 GEMM rate and ``torch.exp``
@@ -57,7 +59,7 @@ class Case:
 
 CASES = [Case(200, 1, "affine"), Case(200, 5, "affine"), Case(200, 1, "rbf"), Case(200, 5, "rbf"),
          Case(700, 1, "affine"), Case(700, 5, "affine"), Case(700, 1, "rbf"), Case(700, 5, "rbf")]
-QUICK = [Case(200, 1, "affine"), Case(200, 5, "rbf")]
+QUICK = [Case(200, 1, "affine"), Case(200, 5, "rbf"), Case(700, 5, "rbf")]
 TARGETS = {1: [0.0], 5: [-1.0, -0.5, 0.0, 0.5, 1.0]}
 
 
@@ -168,17 +170,18 @@ def run_case(case: Case, repeats: int, gemm: float, expr: float) -> dict:
     agent = make_agent(case)
     prop = agent._propagator()
     evaluate(agent, prop)  # warm-up
-    times = []
+    times, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         loss = evaluate(agent, prop)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     t = statistics.median(times)
     mem = peak_mb(lambda: evaluate(agent, prop))
     n_exp, n_flop = counts(agent)
     bound = n_exp / expr + n_flop / gemm
     return {**asdict(case), "support": int(agent.model.factors().support.shape[0]), "J": loss, "time_s": t,
-            "min_s": min(times), "peak_mb": mem, "n_exp": n_exp, "n_flop": n_flop, "bound_s": bound,
+            "min_s": min(times), "cpu_s": min(cpu), "peak_mb": mem, "n_exp": n_exp, "n_flop": n_flop, "bound_s": bound,
             "x_bound": t / bound}
 
 
@@ -199,14 +202,15 @@ def main(argv=None) -> int:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs; "
           f"float64 GEMM {gemm / 1e9:.1f} GFLOP/s, exp {expr / 1e9:.3f} G elements/s")
     rows = []
-    head = (f"{'case':<28} {'support':>7} {'time s':>8} {'min s':>8} {'peak MB':>8} {'exp (M)':>8} "
+    head = (f"{'case':<28} {'support':>7} {'time s':>8} {'min s':>8} {'cpu s':>7} {'peak MB':>8} {'exp (M)':>8} "
             f"{'GFLOP':>7} {'bound s':>8} {'x bound':>8}")
     print(head)
     for case in QUICK if args.quick else CASES:
         r = run_case(case, args.repeats, gemm, expr)
         rows.append(r)
-        print(f"{case.name:<28} {r['support']:>7} {r['time_s']:>8.3f} {r['min_s']:>8.3f} {r['peak_mb']:>8.1f} "
-              f"{r['n_exp'] / 1e6:>8.1f} {r['n_flop'] / 1e9:>7.2f} {r['bound_s']:>8.3f} {r['x_bound']:>8.1f}",
+        print(f"{case.name:<28} {r['support']:>7} {r['time_s']:>8.3f} {r['min_s']:>8.3f} {r['cpu_s']:>7.3f} "
+              f"{r['peak_mb']:>8.1f} {r['n_exp'] / 1e6:>8.1f} {r['n_flop'] / 1e9:>7.2f} {r['bound_s']:>8.3f} "
+              f"{r['x_bound']:>8.1f}",
               flush=True)
     base = {(r["n"], r["policy"]): r["time_s"] for r in rows if r["targets"] == 1}
     for r in rows:
