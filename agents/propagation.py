@@ -91,6 +91,7 @@ class Propagator:
         self.target_cov = torch.as_tensor(target_cov, dtype=_DT)
         if self.target_cov.shape != (D, D):
             raise ValueError(f"target_cov must be ({D}, {D}), got {tuple(self.target_cov.shape)}")
+        self.target_cov = 0.5 * (self.target_cov + self.target_cov.mT)  # exactly symmetric joints below
         ang, plain = list(spec.angle_dims), list(spec.non_angle_dims)
         if factors.support.shape[-1] != len(plain) + 2 * A + F:
             raise ValueError(
@@ -104,6 +105,7 @@ class Propagator:
 
         # z = [x (D), tau - x (D), trig of x's angles (2A), trig of (tau - x)'s angles (2A), v (F), u (F)]
         self._trig_idx = ix(ang + [D + a for a in ang])
+        self._trig_sq = (self._trig_idx[:, None], self._trig_idx[None, :])
         self._trig_rep = self._trig_idx.repeat_interleave(2)  # the input angle of each trig output
         trig_x = [2 * D + j for j in range(2 * A)]
         trig_d = [2 * D + 2 * A + j for j in range(2 * A)]
@@ -113,26 +115,37 @@ class Propagator:
         self._gp_idx = ix(plain + trig_x + list(range(z2 + F, z2 + 2 * F)))
         self._aug_idx = ix(list(range(D)) + trig_x)  # the augmented state [x, sin/cos of x's angles]
         self._ang = ix(ang)
+        self._v_sq = (self._v_idx[:, None], self._v_idx[None, :])
+        self._aug_sq = (self._aug_idx[:, None], self._aug_idx[None, :])
+        self._ang_sq = (self._ang[:, None], self._ang[None, :])
         self._ang_rep = self._ang.repeat_interleave(2)
         self._cost_weight = torch.tensor(spec.cost_weight, dtype=_DT) / spec.cost_width**2
 
     @staticmethod
     def _append(z: Tensor, Z: Tensor, M: Tensor, V: Tensor, C: Tensor) -> tuple[Tensor, Tensor]:
-        """The joint Gaussian of ``[z; y]`` from ``y``'s mean ``M``, covariance ``V`` and ``C = cov[z, y]``."""
+        """The joint Gaussian of ``[z; y]`` from ``y``'s mean ``M``, covariance ``V`` and ``C = cov[z, y]``.
+
+        ``V`` must be symmetric: every kernel used here builds it symmetric entry by entry."""
         top = torch.cat([Z, C], -1)
-        bottom = torch.cat([C.mT, 0.5 * (V + V.mT)], -1)
+        bottom = torch.cat([C.mT, V], -1)
         return torch.cat([z, M], -1), torch.cat([top, bottom], -2)
 
-    def _with_trig(self, z: Tensor, Z: Tensor, idx: Tensor, rep: Tensor) -> tuple[Tensor, Tensor]:
-        """Append ``[sin, cos]`` of the angles ``z[idx]`` (``rep``: ``idx`` with each entry twice)."""
-        Mt, Vt, jac = trig_core(z[..., idx], Z[..., idx, :][..., idx])
+    @staticmethod
+    def _sub(Z: Tensor, rows: Tensor, cols: Tensor) -> Tensor:
+        """``Z[..., rows, :][..., cols]`` in one indexing operation (``rows``: `(K, 1)`, ``cols``: `(1, K')`)."""
+        return Z[..., rows, cols]
+
+    def _with_trig(self, z: Tensor, Z: Tensor, idx: Tensor, rep: Tensor, sq) -> tuple[Tensor, Tensor]:
+        """Append ``[sin, cos]`` of the angles ``z[idx]`` (``rep``: ``idx`` with each entry twice; ``sq``:
+        the index pair of the ``idx x idx`` block)."""
+        Mt, Vt, jac = trig_core(z[..., idx], self._sub(Z, *sq))
         return self._append(z, Z, Mt, Vt, Z[..., rep] * jac[..., None, :])
 
     def _augment(self, m: Tensor, S: Tensor) -> tuple[Tensor, Tensor]:
         """Gaussian of the augmented state ``[x, sin/cos of angles]``."""
         if self._ang.numel() == 0:
             return m, S
-        return self._with_trig(m, S, self._ang, self._ang_rep)
+        return self._with_trig(m, S, self._ang, self._ang_rep, self._ang_sq)
 
     def step(self, m: Tensor, S: Tensor, xi: Tensor, policy_moments=None, centre: Tensor | None = None):
         """One step: ``x_t ~ N(m (B, D), S (B, D, D))``, targets ``xi (B, D)`` -> ``x_{t+1}``.
@@ -151,17 +164,17 @@ class Propagator:
         z = torch.cat([m, xi - m], -1)
         Z = torch.cat([torch.cat([S, -S], -1), torch.cat([-S, S + self.target_cov], -1)], -2)
         if self._trig_idx.numel():
-            z, Z = self._with_trig(z, Z, self._trig_idx, self._trig_rep)
+            z, Z = self._with_trig(z, Z, self._trig_idx, self._trig_rep, self._trig_sq)
         out = ()
         if centre is not None:
             ai = self._aug_idx
-            ec, vc, _ = _saturating_core(z[..., ai], Z[..., ai, :][..., ai], centre, self._cost_weight, True)
+            ec, vc, _ = _saturating_core(z[..., ai], self._sub(Z, *self._aug_sq), centre, self._cost_weight, True)
             out = (ec, vc)
         pi, vi, gi = self._policy_idx, self._v_idx, self._gp_idx
         Zp = Z[..., pi]  # (B, z, P)
         Mv, Vv, Jv = pol(z[..., pi], Zp[..., pi, :])
         z, Z = self._append(z, Z, Mv, Vv, Zp @ Jv)
-        Mu, Vu, ju = sin_core(z[..., vi], Z[..., vi, :][..., vi], self.policy.u_max)  # u = u_max sin(v)
+        Mu, Vu, ju = sin_core(z[..., vi], self._sub(Z, *self._v_sq), self.policy.u_max)  # u = u_max sin(v)
         z, Z = self._append(z, Z, Mu, Vu, Z[..., vi] * ju[..., None, :])
         Zg = Z[..., gi]
         Md, Vd, Jd = gp_moments_prepared(z[..., gi], Zg[..., gi, :], self.gp, solved_cross=True)
