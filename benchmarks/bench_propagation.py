@@ -138,18 +138,11 @@ def exp_rate() -> float:
     return reps * x.numel() / (time.perf_counter() - t0)
 
 
-def _vm_hwm_mb() -> float:
+def _status_mb(key: str) -> float:
+    """A ``/proc/self/status`` memory field (``VmHWM``, ``VmRSS``) in MB."""
     with open("/proc/self/status") as fh:
         for line in fh:
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
-
-
-def _vm_rss_mb() -> float:
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith("VmRSS:"):
+            if line.startswith(key + ":"):
                 return int(line.split()[1]) / 1024
     return float("nan")
 
@@ -161,9 +154,9 @@ def peak_mb(fn) -> float:
             fh.write("5")
     except OSError:
         return float("nan")
-    base = _vm_rss_mb()
+    base = _status_mb("VmRSS")
     fn()
-    return _vm_hwm_mb() - base
+    return _status_mb("VmHWM") - base
 
 
 def run_case(case: Case, repeats: int, gemm: float, expr: float) -> dict:
