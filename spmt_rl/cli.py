@@ -156,7 +156,7 @@ def evaluate(run_dir: Path, rollouts: int = 10, seed: int = 12345, generalisatio
         from spmt_rl.arm_experiment import evaluate_arm
 
         return evaluate_arm(run_dir, rollouts, seed)
-    from spmt_rl.cartpole_experiment import agent_policy, nearest_controller_policy, rollout_costs
+    from spmt_rl.cartpole_experiment import agent_policy, evaluate_generalisation, nearest_controller_policy
 
     env = _make_env(preset["env_id"])
     agents = _load_agents(run_dir, preset, env)
@@ -165,15 +165,14 @@ def evaluate(run_dir: Path, rollouts: int = 10, seed: int = 12345, generalisatio
     H = agent.config.horizon
     last = max(1, int(round(2.0 / agent.spec.dt)))  # the last 2 s
     taus = np.concatenate([a.training_targets[:, 0] for a in agents])
-    costs = rollout_costs(policy, taus, rollouts, H, seed)  # (T, R, H)
-    results = {}
-    for tau, c in zip(taus, costs, strict=True):
-        per = c.mean(1)
-        results[f"{tau:+.2f}"] = {
-            "mean_cost_per_step": float(per.mean()),
-            "stderr95": float(1.96 * per.std(ddof=1) / np.sqrt(len(per))) if len(per) > 1 else None,
-            "mean_cost_per_step_last_2s": float(c[:, -last:].mean()),
+    at = evaluate_generalisation(policy, taus, rollouts, H, seed, last_steps=last)  # the same reduction
+    results = {
+        f"{tau:+.2f}": {
+            "mean_cost_per_step": m, "stderr95": se if rollouts > 1 else None, "mean_cost_per_step_last_2s": tail,
         }
+        for tau, m, se, tail in zip(taus, at["mean_cost_per_step"], at["stderr95"], at["mean_cost_last_2s"],
+                                    strict=True)
+    }  # fmt: skip
     out = {"run_dir": str(run_dir), "rollouts_per_target": rollouts, "seed": seed, "targets": results}
     (run_dir / "evaluation.json").write_text(json.dumps(out, indent=2))
     if generalisation:
