@@ -1,4 +1,7 @@
-"""Target-conditioned policies: ``u = u_max * sin(pi(p; theta))`` on the policy input ``p``.
+"""Target-conditioned policies: ``u = u_max * squash(pi(p; theta))`` on the policy input ``p``.
+
+The squash is ``sin`` (MATH section 2, the default) or PILCO's ``gSat``, ``(9 sin v + sin 3v) / 8``
+(``squash="sat"``): both are bounded by ``u_max``; ``gSat`` is flatter near its peaks.
 
 The policy input is built from the state ``x`` and the target ``tau`` (both in state space, Eq. 11)
 by :class:`PolicyFeatures`: the non-angle dimensions of ``x``, ``[sin, cos]`` of its angles, then the
@@ -18,12 +21,14 @@ import torch
 from gpytorch.constraints import Positive
 from torch import Tensor, nn
 
-from spmt_rl.moments import affine_moments, gp_moments_prepared, prepare_gp, sin_moments
+from spmt_rl.moments import affine_moments, gp_moments_prepared, prepare_gp, sat_moments, sin_moments
+from spmt_rl.moments.transforms import sat_core, sin_core
 from spmt_rl.spec import GoalEnvSpec
 
 __all__ = ["AffinePolicy", "Policy", "PolicyFeatures", "RBFPolicy", "make_policy"]
 
 _DT = torch.float64
+SQUASHES = ("sin", "sat")
 
 
 class PolicyFeatures:
@@ -60,9 +65,12 @@ class PolicyFeatures:
 class Policy(nn.Module):
     """Base class: a map from the policy input `(..., P)` to pre-squash controls `(..., F)`."""
 
-    def __init__(self, features: PolicyFeatures):
+    def __init__(self, features: PolicyFeatures, *, squash: str = "sin"):
         super().__init__()
+        if squash not in SQUASHES:
+            raise ValueError(f"unknown squash {squash!r}; choose one of {SQUASHES}")
         self.features = features
+        self.squash = squash
         spec = features.spec
         self.register_buffer("u_max", torch.tensor(spec.action_bound, dtype=_DT))
         self.input_dim, self.output_dim = features.dim, spec.action_dim
@@ -81,19 +89,27 @@ class Policy(nn.Module):
 
     def act(self, state: Tensor, target_state: Tensor) -> Tensor:
         """Deterministic controls `(..., F)` in ``[-u_max, u_max]`` for states and targets `(..., D)`."""
-        return self.u_max * torch.sin(self.pre_squash(self.features(state, target_state)))
+        v = self.pre_squash(self.features(state, target_state))
+        if self.squash == "sat":
+            return self.u_max * (9 * torch.sin(v) + torch.sin(3 * v)) / 8
+        return self.u_max * torch.sin(v)
+
+    def squash_core(self, mi: Tensor, sii: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The squash's ``(M, V, diagonal of E[du/dv])`` for ``v ~ N(mi (..., F), sii (..., F, F))`` (no checks)."""
+        return (sat_core if self.squash == "sat" else sin_core)(mi, sii, self.u_max)
 
 
-def squash_moments(mean: Tensor, cov: Tensor, u_max: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """``u = u_max * sin(v)`` for ``v ~ N(mean (..., F), cov)``: ``(M, V, S^{-1}C)`` (MATH section 2)."""
-    return sin_moments(mean, cov, list(range(mean.shape[-1])), u_max, solved_cross=True, validate=False)
+def squash_moments(mean: Tensor, cov: Tensor, u_max: Tensor, squash: str = "sin") -> tuple[Tensor, Tensor, Tensor]:
+    """``u = u_max * squash(v)`` for ``v ~ N(mean (..., F), cov)``: ``(M, V, S^{-1}C)`` (MATH section 2)."""
+    fn = sat_moments if squash == "sat" else sin_moments
+    return fn(mean, cov, list(range(mean.shape[-1])), u_max, solved_cross=True, validate=False)
 
 
 class AffinePolicy(Policy):
     """``v = A p + b`` (paper section 5.2); ``A: (F, P)``, ``b: (F,)``, both initialised to ``init_scale * N(0, 1)``."""
 
-    def __init__(self, features: PolicyFeatures, *, init_scale: float = 0.0, generator=None):
-        super().__init__(features)
+    def __init__(self, features: PolicyFeatures, *, init_scale: float = 0.0, generator=None, squash: str = "sin"):
+        super().__init__(features, squash=squash)
         F, P = self.output_dim, self.input_dim
         self.A = nn.Parameter(init_scale * torch.randn(F, P, generator=generator, dtype=_DT))
         self.b = nn.Parameter(init_scale * torch.randn(F, generator=generator, dtype=_DT))
@@ -123,8 +139,9 @@ class RBFPolicy(Policy):
         lengthscale: Tensor | None = None,
         target_scale: float = 0.1,
         generator=None,
+        squash: str = "sin",
     ):
-        super().__init__(features)
+        super().__init__(features, squash=squash)
         centres = torch.as_tensor(centres, dtype=_DT)
         if centres.ndim != 2 or centres.shape[1] != self.input_dim:
             raise ValueError(f"centres must be (K, {self.input_dim}), got {tuple(centres.shape)}")
@@ -173,11 +190,12 @@ class RBFPolicy(Policy):
 
 def make_policy(
     kind: str, features: PolicyFeatures, *, num_basis: int = 100, centre_samples: Tensor | None = None,
-    generator: torch.Generator | None = None,
+    generator: torch.Generator | None = None, squash: str = "sin",
 ) -> Policy:  # fmt: skip
-    """A policy by name: ``"rbf"`` (``num_basis`` centres from ``centre_samples (>= K, P)``) or ``"affine"``."""
+    """A policy by name: ``"rbf"`` (``num_basis`` centres from ``centre_samples (>= K, P)``) or ``"affine"``,
+    with the squash ``"sin"`` or ``"sat"``."""
     if kind == "affine":
-        return AffinePolicy(features, generator=generator)
+        return AffinePolicy(features, generator=generator, squash=squash)
     if kind == "rbf":
         if centre_samples is None or centre_samples.shape[0] < num_basis:
             raise ValueError(f"the RBF policy needs at least num_basis = {num_basis} centre samples")
@@ -186,5 +204,5 @@ def make_policy(
         ell = torch.tensor(
             [0.7 if n.startswith(("sin(", "cos(", "d_sin(", "d_cos(")) else 1.0 for n in names]
         )
-        return RBFPolicy(features, centre_samples[idx], lengthscale=ell.to(_DT), generator=generator)
+        return RBFPolicy(features, centre_samples[idx], lengthscale=ell.to(_DT), generator=generator, squash=squash)
     raise ValueError(f"unknown policy {kind!r}; choose 'rbf' or 'affine'")

@@ -6,7 +6,7 @@ to the growing Gaussian ``z`` (so every cross-covariance is kept):
 1. ``z = [x; tau - x]`` (Eq. 11, :func:`state_target_joint`);
 2. ``[sin, cos]`` of the angles of both halves (:func:`trig_moments`);
 3. the policy on its input features (:class:`PolicyFeatures`) -> pre-squash controls ``v``;
-4. ``u = u_max sin(v)`` (:func:`sin_moments`);
+4. ``u = u_max squash(v)`` (:meth:`Policy.squash_core`: ``sin`` or PILCO's ``gSat``);
 5. the GP on ``[x (angles as sin/cos), u]`` -> state difference ``delta`` (full GP moment matching);
 6. ``m' = m + E[delta]``, ``S' = S + V_delta + cov[x, delta] + cov[x, delta]^T``.
 
@@ -15,7 +15,7 @@ the saturating cost on the augmented state with the target's mean as centre. All
 are one leading batch dimension; there is no Python loop over targets or data.
 
 Speed (issue 9, ``benchmarks/bench_propagation.py``): the step is written against the transforms'
-unchecked kernels (:func:`~spmt_rl.moments.transforms.trig_core`, ``sin_core``, the prepared GP) with
+unchecked kernels (:func:`~spmt_rl.moments.transforms.trig_core`, ``sin_core`` or ``sat_core``, the prepared GP) with
 the index tensors built once, and every cross-covariance a transform adds is formed directly from its
 sparse solved cross (a column selection times the expected Jacobian) rather than through a general
 ``join``. The dynamics GP is prepared once per :class:`Propagator`, the policy once per prediction.
@@ -33,7 +33,7 @@ import torch
 from torch import Tensor
 
 from spmt_rl.moments import GPFactors, gp_moments_prepared, prepare_gp
-from spmt_rl.moments.transforms import _saturating_core, sin_core, trig_core
+from spmt_rl.moments.transforms import _saturating_core, trig_core
 from spmt_rl.spec import GoalEnvSpec
 
 from .policies import Policy
@@ -174,7 +174,7 @@ class Propagator:
         Zp = Z[..., pi]  # (B, z, P)
         Mv, Vv, Jv = pol(z[..., pi], Zp[..., pi, :])
         z, Z = self._append(z, Z, Mv, Vv, Zp @ Jv)
-        Mu, Vu, ju = sin_core(z[..., vi], self._sub(Z, *self._v_sq), self.policy.u_max)  # u = u_max sin(v)
+        Mu, Vu, ju = self.policy.squash_core(z[..., vi], self._sub(Z, *self._v_sq))  # u = u_max squash(v)
         z, Z = self._append(z, Z, Mu, Vu, Z[..., vi] * ju[..., None, :])
         Zg = Z[..., gi]
         Md, Vd, Jd = gp_moments_prepared(z[..., gi], Zg[..., gi, :], self.gp, solved_cross=True)

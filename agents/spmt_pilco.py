@@ -52,6 +52,7 @@ class AgentConfig:
         training_targets: `(n, T)` training targets (the user's target coordinates, e.g. cart positions).
         target_cov: `(D, D)` target covariance ``Xi`` in state space (zeros: deterministic targets).
         policy: ``"rbf"`` or ``"affine"``.
+        squash: the bounded output map, ``"sin"`` (MATH section 2) or ``"sat"`` (PILCO's ``gSat``).
         num_basis: RBF basis functions.
         horizon: prediction and rollout length in steps.
         seed: seeds every random choice of the agent (not global RNGs).
@@ -65,6 +66,7 @@ class AgentConfig:
     training_targets: list[list[float]]
     target_cov: list[list[float]]
     policy: str = "rbf"
+    squash: str = "sin"
     num_basis: int = 100
     horizon: int = 40
     seed: int = 0
@@ -168,6 +170,7 @@ class SPMTPILCO:
             num_basis=cfg.num_basis,
             centre_samples=samples,
             generator=self.generator,
+            squash=cfg.squash,
         )
 
     # ----------------------------------------------------------------- acting

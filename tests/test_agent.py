@@ -1,6 +1,8 @@
 """SPMT-PILCO: policies, propagation against Monte Carlo, objective gradient, target selection,
 save/load, resuming, TensorBoard tags."""
 
+import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -54,6 +56,21 @@ def rbf_policy(num_basis=20, seed=0, lengthscale_scale=1.0):
     with torch.no_grad():
         pol.raw_lengthscale.copy_(pol.lengthscale_constraint.inverse_transform(pol.lengthscale * lengthscale_scale))
     return pol
+
+
+def test_sat_squash_policy_acts_within_bounds_and_round_trips(tmp_path):
+    """``squash="sat"`` (PILCO's gSat) reaches the config, the policy and a saved checkpoint."""
+    env = gym.make("SPMTCartPole-v0")
+    agent = SPMTPILCO(env, [0.0], policy="affine", horizon=5, squash="sat", progress=False)
+    assert agent.policy.squash == "sat"
+    with torch.no_grad():
+        agent.policy.b.fill_(math.pi / 2)
+    u = agent.act(np.zeros(4), np.array([0.0]))
+    np.testing.assert_allclose(u, [SPEC.action_bound[0]])
+    agent.save(tmp_path / "a.pt")
+    assert SPMTPILCO.load(tmp_path / "a.pt", env).policy.squash == "sat"
+    with pytest.raises(ValueError, match="squash"):
+        SPMTPILCO(env, [0.0], squash="tanh", progress=False)
 
 
 def test_policy_features_are_named_from_the_spec():
@@ -389,11 +406,13 @@ def _reference_step(prop: Propagator, m, S, xi):
         gp_moments_from_factors,
         join,
         marginal,
+        sat_moments,
         sin_moments,
         state_target_joint,
         trig_moments,
     )
 
+    squash = sat_moments if prop.policy.squash == "sat" else sin_moments
     spec, D, F, A = prop.spec, prop.spec.state_dim, prop.spec.action_dim, len(prop.spec.angle_dims)
     ang, plain = list(spec.angle_dims), list(spec.non_angle_dims)
     trig_x = [2 * D + j for j in range(2 * A)]
@@ -405,7 +424,7 @@ def _reference_step(prop: Propagator, m, S, xi):
     Mv, Vv, Jv = prop.policy.pre_squash_moments(*marginal(z, Z, pidx))
     z, Z = join(z, Z, Mv, Vv, Jv, pidx)
     vidx = list(range(2 * D + 4 * A, 2 * D + 4 * A + F))
-    Mu, Vu, Ju = sin_moments(*marginal(z, Z, vidx), list(range(F)), prop.policy.u_max, solved_cross=True)
+    Mu, Vu, Ju = squash(*marginal(z, Z, vidx), list(range(F)), prop.policy.u_max, solved_cross=True)
     z, Z = join(z, Z, Mu, Vu, Ju, vidx)
     gidx = plain + trig_x + [i + F for i in vidx]
     f = prop.factors
@@ -415,14 +434,15 @@ def _reference_step(prop: Propagator, m, S, xi):
     return m + Md, 0.5 * (S1 + S1.mT)
 
 
-@pytest.mark.parametrize("kind", ["affine", "rbf"])
-def test_fast_step_equals_composition_of_public_transforms(cartpole_gp, kind):
+@pytest.mark.parametrize("kind, squash", [("affine", "sin"), ("rbf", "sin"), ("affine", "sat"), ("rbf", "sat")])
+def test_fast_step_equals_composition_of_public_transforms(cartpole_gp, kind, squash):
     """The propagator's hand-joined step (unchecked kernels, direct cross-covariances, one trig per step
     shared with the cost) gives what the general contract functions give, values and gradients."""
     from spmt_rl.moments import join, saturating_cost, trig_moments
 
     g = torch.Generator().manual_seed(3)
     policy = AffinePolicy(PolicyFeatures(SPEC), init_scale=0.3, generator=g) if kind == "affine" else rbf_policy()
+    policy.squash = squash
     prop = Propagator(SPEC, policy, cartpole_gp.factors(), XI, 3)
     xi = targets_state([-0.5, 0.2, 0.8])
     m0 = torch.tensor(SPEC.start_mean).expand(3, 4)

@@ -19,6 +19,7 @@ from spmt_rl.moments import (
     gp_moments_from_factors,
     join,
     marginal,
+    sat_moments,
     saturating_cost,
     sin_moments,
     state_target_joint,
@@ -182,6 +183,18 @@ def test_sin_moments_match_monte_carlo(d, k, seed):
     M, V, C = sin_moments(mean, cov, idx, scale)
     x = _samples(g, mean, factor)
     assert_moments_mc(M, V, C, x, scale * torch.sin(x[:, idx]))
+
+
+@pytest.mark.parametrize("d, k, seed", [(1, 1, 0), (4, 2, 1), (10, 4, 2)])
+def test_sat_moments_match_monte_carlo(d, k, seed):
+    g = torch.Generator().manual_seed(seed)
+    mean, cov, factor = _gaussian(g, d, scale=1.2)
+    idx = torch.randperm(d, generator=g)[:k]
+    scale = 1 + 2 * _rand(g, k)
+    M, V, C = sat_moments(mean, cov, idx, scale)
+    x = _samples(g, mean, factor)
+    a = x[:, idx]
+    assert_moments_mc(M, V, C, x, scale * (9 * torch.sin(a) + torch.sin(3 * a)) / 8)
 
 
 @pytest.mark.parametrize("d, k, seed", [(1, 1, 0), (3, 2, 1), (8, 3, 2)])

@@ -12,6 +12,7 @@ from spmt_rl.moments import (
     cross_cov,
     join,
     marginal,
+    sat_moments,
     saturating_cost,
     sin_moments,
     state_target_joint,
@@ -37,6 +38,7 @@ def _weight(g, d, rank):
 
 TRANSFORMS = {  # name -> fn(mean, cov, generator, **keywords)
     "sin": lambda m, S, g, **kw: sin_moments(m, S, [2, 0], torch.tensor([2.0, 0.5], dtype=F64), **kw),
+    "sat": lambda m, S, g, **kw: sat_moments(m, S, [1, 0], torch.tensor([3.0, 0.7], dtype=F64), **kw),
     "trig": lambda m, S, g, **kw: trig_moments(m, S, [1, 2], 3.0, **kw),
     "trig_per_output": lambda m, S, g, **kw: trig_moments(m, S, [1], torch.tensor([1.0, 2.0], dtype=F64),
                                                           **kw),
@@ -102,6 +104,11 @@ def test_zero_cov_gives_point_values():
     assert torch.equal(V, torch.zeros(2, 2, dtype=F64)) and torch.equal(C, torch.zeros(3, 2, dtype=F64))
     _, _, J = sin_moments(m, zero, [0, 2], 2.0, solved_cross=True)
     torch.testing.assert_close(J[[0, 2], [0, 1]], 2.0 * torch.cos(m[[0, 2]]))
+    M, V, C = sat_moments(m, zero, [0, 2], 2.0)
+    torch.testing.assert_close(M, 2.0 * (9 * torch.sin(m[[0, 2]]) + torch.sin(3 * m[[0, 2]])) / 8)
+    assert torch.equal(V, torch.zeros(2, 2, dtype=F64)) and torch.equal(C, torch.zeros(3, 2, dtype=F64))
+    _, _, J = sat_moments(m, zero, [0, 2], 2.0, solved_cross=True)
+    torch.testing.assert_close(J[[0, 2], [0, 1]], 2.0 * (9 * torch.cos(m[[0, 2]]) + 3 * torch.cos(3 * m[[0, 2]])) / 8)
     M, V, C = trig_moments(m, zero, [1])
     torch.testing.assert_close(M, torch.stack([torch.sin(m[1]), torch.cos(m[1])]))
     assert torch.equal(V, torch.zeros(2, 2, dtype=F64))
@@ -212,3 +219,12 @@ def test_cost_variance_far_from_the_target_is_finite():
     cov = torch.diag(torch.tensor([0.7, 1e-3], dtype=F64))
     ec, vc, _ = saturating_cost(mean, cov, torch.zeros(2, dtype=F64), w)
     assert torch.isfinite(vc) and 0 <= vc.item() < 1e-8 and ec.item() == pytest.approx(1.0)
+
+
+def test_sat_is_bounded_and_flat_at_its_peak():
+    """gSat reaches exactly the bound at pi/2 and stays closer to it than the plain sine nearby."""
+    m = torch.tensor([math.pi / 2, math.pi / 2 + 0.5], dtype=F64)
+    zero = torch.zeros(2, 2, dtype=F64)
+    M, _, _ = sat_moments(m, zero, [0, 1], 10.0)
+    torch.testing.assert_close(M[0], torch.tensor(10.0, dtype=F64))
+    assert 9.7 < M[1].item() < 10.0 and M[1].item() > 10 * math.sin(m[1].item()) + 0.9

@@ -29,6 +29,7 @@ from spmt_rl.moments.gp import (
 from spmt_rl.moments.joining import cross_cov, join, marginal
 from spmt_rl.moments.transforms import (
     affine_moments,
+    sat_moments,
     saturating_cost,
     sin_moments,
     state_target_joint,
@@ -48,6 +49,7 @@ __all__ = [
     "marginal",
     "prepare_gp",
     "saturating_cost",
+    "sat_moments",
     "sin_moments",
     "state_target_joint",
     "trig_moments",

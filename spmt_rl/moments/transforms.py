@@ -17,7 +17,9 @@ from torch import Tensor
 
 from spmt_rl.moments import _validate as v
 
-__all__ = ["affine_moments", "saturating_cost", "sin_moments", "state_target_joint", "trig_moments"]
+__all__ = [
+    "affine_moments", "saturating_cost", "sat_moments", "sin_moments", "state_target_joint", "trig_moments",
+]
 
 Index = Sequence[int] | Tensor
 
@@ -80,6 +82,22 @@ def sin_core(mi: Tensor, sii: Tensor, sc: Tensor) -> tuple[Tensor, Tensor, Tenso
     return mu, var, sc * e * torch.cos(mi)
 
 
+def sat_core(mi: Tensor, sii: Tensor, sc: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``y = sc * (9 sin(a) + sin(3 a)) / 8`` (PILCO's ``gSat``) for ``a ~ N(mi (..., K), sii (..., K, K))``:
+    ``M``, ``V`` and the diagonal ``(..., K)`` of the solved cross ``E[dy/da]`` (no checks; the kernel of
+    :func:`sat_moments`).
+
+    ``y`` is the sum of the two halves of ``sc' * sin(w)`` with ``w = [a, 3 a]`` (Gaussian, covariance
+    ``[[S, 3 S], [3 S, 9 S]]``) and ``sc' = [9 sc / 8, sc / 8]``, so it reuses :func:`sin_core`.
+    """
+    k = mi.shape[-1]
+    w = torch.cat([mi, 3 * mi], -1)
+    sw = torch.cat([torch.cat([sii, 3 * sii], -1), torch.cat([3 * sii, 9 * sii], -1)], -2)
+    mu2, var2, jac2 = sin_core(w, sw, torch.cat([sc * 9 / 8, sc / 8]))
+    v4 = var2.unflatten(-1, (2, k)).unflatten(-3, (2, k))  # (..., 2, K, 2, K)
+    return mu2[..., :k] + mu2[..., k:], v4.sum((-4, -2)), jac2[..., :k] + 3 * jac2[..., k:]
+
+
 def trig_core(mi: Tensor, sii: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """``y = [sin a_1, cos a_1, ...]`` for ``a ~ N(mi (..., K), sii (..., K, K))``: ``M (..., 2K)``,
     ``V (..., 2K, 2K)`` and ``jac (..., 2K)``, the nonzero entries of the solved cross ``E[dy/da]``
@@ -125,6 +143,23 @@ def sin_moments(mean: Tensor, cov: Tensor, idx: Index, scale: float | Tensor = 1
     idx = v.check_index("idx", idx, d, mean.device)
     sc = _scale(scale, idx.numel(), 1, mean, validate)
     mu, var, jac = sin_core(mean[..., idx], cov[..., idx, :][..., idx], sc)
+    cs = _selector(idx, d, mean) * jac[..., None, :]
+    return mu, var, _finish(cov, cs, solved_cross)
+
+
+def sat_moments(mean: Tensor, cov: Tensor, idx: Index, scale: float | Tensor = 1.0, *,
+                solved_cross: bool = False, validate: bool = True) -> tuple[Tensor, Tensor, Tensor]:
+    """Moments of ``y_k = scale_k * (9 sin(x[idx_k]) + sin(3 x[idx_k])) / 8`` for ``x ~ N(mean, cov)``.
+
+    PILCO's default squash ``gSat`` (MATH.md section 2, built from the same identities as
+    :func:`sin_moments`): bounded by ``scale`` like the plain sine but flatter near its peaks, so a
+    bang-bang control needs a less precise pre-squash value. Arguments and returns as in :func:`sin_moments`.
+    """
+    mean, cov = v.check_gaussian(mean, cov, validate=validate)
+    d = mean.shape[-1]
+    idx = v.check_index("idx", idx, d, mean.device)
+    sc = _scale(scale, idx.numel(), 1, mean, validate)
+    mu, var, jac = sat_core(mean[..., idx], cov[..., idx, :][..., idx], sc)
     cs = _selector(idx, d, mean) * jac[..., None, :]
     return mu, var, _finish(cov, cs, solved_cross)
 
