@@ -191,7 +191,8 @@ def evaluate_generalisation(
         A JSON-serialisable dict: ``targets`` `(T,)`, ``mean_cost_per_step`` `(T,)` (over steps and
         rollouts), ``stderr95`` `(T,)` (``1.96 sd / sqrt(R)`` of the per-rollout mean cost per step),
         ``mean_cost_last_2s`` `(T,)` (over the last ``last_steps`` steps and the rollouts),
-        ``cost_curve`` `(T, H)` (mean cost after each step), ``cost_curve_stderr95`` `(T, H)`, and
+        ``cost_curve`` `(T, H)` (mean cost after each step), ``cost_curve_stderr95`` `(T, H)`,
+        ``swing_up_s`` `(T,)` (median over rollouts of :func:`swing_up_times`), and
         ``rollouts``, ``horizon``, ``seed``, ``last_steps``, ``dt``.
     """
     targets = np.asarray(targets, dtype=np.float64).reshape(-1)
@@ -211,6 +212,7 @@ def evaluate_generalisation(
         "mean_cost_last_2s": costs[:, :, H - last :].mean((1, 2)).tolist(),
         "cost_curve": costs.mean(1).tolist(),
         "cost_curve_stderr95": curve_se.tolist(),
+        "swing_up_s": np.median(swing_up_times(costs), 1).tolist(),
         "rollouts": int(R),
         "horizon": int(H),
         "seed": int(seed),
@@ -220,6 +222,22 @@ def evaluate_generalisation(
     for tau, m, s in zip(out["targets"], out["mean_cost_per_step"], out["stderr95"], strict=True):
         log.debug("target %+.1f: mean cost per step %.4f ± %.4f", tau, m, s)
     return out
+
+
+def swing_up_times(costs: np.ndarray, threshold: float = 0.5, dt: float = DT) -> np.ndarray:
+    """Time of the first step whose cost is below ``threshold`` (the tip is within ``1.18 a`` of the goal,
+    ``a`` the cost width), per rollout; ``inf`` where it never is.
+
+    Args:
+        costs: `(..., H)` incurred costs after steps ``1..H``.
+
+    Returns:
+        `(...)` times in seconds (step ``t`` ends at ``t * dt``).
+    """
+    costs = np.asarray(costs)
+    below = costs < threshold
+    first = np.argmax(below, -1).astype(np.float64) + 1
+    return np.where(below.any(-1), first * dt, np.inf)
 
 
 # ----------------------------------------------------------------------------- figures

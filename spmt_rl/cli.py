@@ -169,9 +169,10 @@ def evaluate(run_dir: Path, rollouts: int = 10, seed: int = 12345, generalisatio
     results = {
         f"{tau:+.2f}": {
             "mean_cost_per_step": m, "stderr95": se if rollouts > 1 else None, "mean_cost_per_step_last_2s": tail,
+            "swing_up_s": up,
         }
-        for tau, m, se, tail in zip(taus, at["mean_cost_per_step"], at["stderr95"], at["mean_cost_last_2s"],
-                                    strict=True)
+        for tau, m, se, tail, up in zip(taus, at["mean_cost_per_step"], at["stderr95"], at["mean_cost_last_2s"],
+                                        at["swing_up_s"], strict=True)
     }  # fmt: skip
     out = {"run_dir": str(run_dir), "rollouts_per_target": rollouts, "seed": seed, "targets": results}
     (run_dir / "evaluation.json").write_text(json.dumps(out, indent=2))
@@ -299,8 +300,8 @@ def main(argv: list[str] | None = None) -> int:
                      g["mean_cost_between"], g["expected_at_-0.5"], g["incurred_at_-0.5"])
         for tau, r in out.get("targets", {}).items():
             log.info(
-                "target %s: mean cost per step %.4f ± %s (95%%), last 2 s %.4f",
-                tau, r["mean_cost_per_step"], r["stderr95"], r["mean_cost_per_step_last_2s"],
+                "target %s: mean cost per step %.4f ± %s (95%%), last 2 s %.4f, swing-up %.1f s (median)",
+                tau, r["mean_cost_per_step"], r["stderr95"], r["mean_cost_per_step_last_2s"], r["swing_up_s"],
             )  # fmt: skip
     return 0
 

@@ -18,6 +18,7 @@ from spmt_rl.cartpole_experiment import (
     nearest_controller_policy,
     report_table,
     rollout_costs,
+    swing_up_times,
 )
 from spmt_rl.envs.cartpole import SPMTCartPoleEnv
 
@@ -248,3 +249,9 @@ def test_report_table_has_paper_numbers():
     other = next(line for line in lines if line.startswith("other"))
     assert other.split()[2] == "-" and other.split()[4] == "-"
     assert "0.2337" not in table  # no exp2 row
+
+
+def test_swing_up_times_are_the_first_step_below_threshold():
+    costs = np.array([[1.0, 0.9, 0.4, 0.6, 0.1], [1.0, 1.0, 1.0, 1.0, 0.7], [0.2, 1.0, 1.0, 1.0, 1.0]])
+    np.testing.assert_allclose(swing_up_times(costs), [0.3, np.inf, 0.1])
+    assert swing_up_times(costs[None]).shape == (1, 3)
