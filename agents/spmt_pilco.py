@@ -57,6 +57,9 @@ class AgentConfig:
         horizon: prediction and rollout length in steps.
         seed: seeds every random choice of the agent (not global RNGs).
         policy_iters: L-BFGS iterations per policy search.
+        policy_restarts: further searches per trial, each from the best parameters so far plus
+            ``restart_noise * N(0, 1)`` on every parameter; the best objective wins (PILCO's local optima).
+        restart_noise: standard deviation of those perturbations (in the parameters' own units).
         gp_iters: L-BFGS iterations per GP fit.
         target_selection: ``"utility"`` (Eq. 25), ``"round_robin"`` or ``"random"``.
         sparse_threshold, num_inducing: when and how the GP goes sparse.
@@ -71,6 +74,8 @@ class AgentConfig:
     horizon: int = 40
     seed: int = 0
     policy_iters: int = 50
+    policy_restarts: int = 0
+    restart_noise: float = 0.1
     gp_iters: int = 100
     target_selection: str = "utility"
     sparse_threshold: int = 300
@@ -317,6 +322,37 @@ class SPMTPILCO:
         iters = int(opt.state[opt._params[0]].get("n_iter", 0))
         return {"objective": best["loss"], "iterations": iters, "evaluations": best["evals"]}
 
+    def search_policy(self) -> dict[str, Any]:
+        """:meth:`optimize_policy`, then ``policy_restarts`` more searches from perturbed copies of the best
+        parameters so far (perturbations drawn from the agent's generator); keeps the best.
+
+        Returns the summed ``iterations`` and ``evaluations``, the best ``objective`` and, with restarts,
+        ``restart_objectives`` (the first search's objective, then each restart's).
+        """
+        out = self.optimize_policy()
+        cfg = self.config
+        if cfg.policy_restarts <= 0:
+            return out
+        params = [p for p in self.policy.parameters() if p.requires_grad]
+        best = [p.detach().clone() for p in params]
+        objectives = [out["objective"]]
+        for _ in range(cfg.policy_restarts):
+            with torch.no_grad():
+                for p, v in zip(params, best, strict=True):
+                    p.copy_(v + cfg.restart_noise * torch.randn(v.shape, generator=self.generator, dtype=v.dtype))
+            res = self.optimize_policy()
+            objectives.append(res["objective"])
+            out["iterations"] += res["iterations"]
+            out["evaluations"] += res["evaluations"]
+            if res["objective"] < out["objective"]:
+                out["objective"] = res["objective"]
+                best = [p.detach().clone() for p in params]
+        with torch.no_grad():
+            for p, v in zip(params, best, strict=True):
+                p.copy_(v)
+        out["restart_objectives"] = objectives
+        return out
+
     def target_utilities(self, state_covs: np.ndarray | None = None) -> np.ndarray:
         """Eq. 25: ``U(tau_i) = sum_t |Sigma_t | tau_i|`` over the predicted trajectory, `(n,)`.
 
@@ -387,7 +423,7 @@ class SPMTPILCO:
                 if callback is not None and callback(self, "model_fit", rec) is False:
                     return self
                 t0 = time.perf_counter()
-                search = self.optimize_policy()
+                search = self.search_policy()
                 rec.update(
                     policy_search_s=time.perf_counter() - t0, **{f"policy_{k}": v for k, v in search.items()}
                 )

@@ -265,6 +265,8 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--no-progress", action="store_true")
     t.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     t.add_argument("--policy-iters", type=int, default=None, help="override the preset's L-BFGS iterations")
+    t.add_argument("--policy-restarts", type=int, default=None,
+                   help="further searches per trial from perturbed best parameters (new runs only)")
     t.add_argument("--squash", choices=("sin", "sat"), default=None,
                    help="override the policy's squash: sin (default) or PILCO's gSat (new runs only)")
     e = sub.add_parser("evaluate", help="evaluate a run's policy at its training targets")
@@ -285,6 +287,8 @@ def main(argv: list[str] | None = None) -> int:
         overrides = {} if args.policy_iters is None else {"policy_iters": args.policy_iters}
         if args.squash is not None:
             overrides["squash"] = args.squash
+        if args.policy_restarts is not None:
+            overrides["policy_restarts"] = args.policy_restarts
         agent = train(args.preset, run_dir, args.trials, args.seed, progress=not args.no_progress, **overrides)
         last = agent.history[-1]
         log.info("done: %d trials, last cost sum %.3f", len(agent.history), last["cost_sum"])

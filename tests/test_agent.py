@@ -307,6 +307,25 @@ def test_target_selection_strategies(learned):
     assert [rr.select_target(t)[0] for t in range(4)] == [0, 1, 2, 0]
 
 
+def test_restarts_keep_the_best_search(learned):
+    """``policy_restarts`` perturbs the best parameters, searches again and keeps the lowest objective."""
+    agent, _ = learned
+    state = {k: v.clone() for k, v in agent.policy.state_dict().items()}
+    saved = agent.config.policy_restarts, agent.config.restart_noise, agent.config.policy_iters
+    agent.config.policy_restarts, agent.config.restart_noise, agent.config.policy_iters = 2, 0.3, 3
+    try:
+        out = agent.search_policy()
+        objs = out["restart_objectives"]
+        assert len(objs) == 3 and out["objective"] == min(objs)
+        with torch.no_grad():
+            now = agent.objective()[0].item()
+        assert now == pytest.approx(out["objective"], rel=1e-9)  # no-grad path: other summation order
+        assert out["iterations"] <= 9 and out["evaluations"] >= 3
+    finally:
+        agent.config.policy_restarts, agent.config.restart_noise, agent.config.policy_iters = saved
+        agent.policy.load_state_dict(state)
+
+
 def test_non_finite_objective_restores_parameters(learned, monkeypatch):
     agent, _ = learned
     before = [p.detach().clone() for p in agent.policy.parameters()]
