@@ -176,6 +176,7 @@ def evaluate_generalisation(
     horizon: int = 40,
     seed: int = 12345,
     last_steps: int | None = None,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The numbers of Figure 3: cost per step of a policy at every test target.
 
@@ -186,6 +187,7 @@ def evaluate_generalisation(
         horizon: steps per rollout ``H``.
         seed: base seed of :func:`rollout_costs`.
         last_steps: steps of the final phase (default: the last 2 s, 20 steps; at most ``H``).
+        env_kwargs: further arguments of the vector env (as in :func:`rollout_costs`).
 
     Returns:
         A JSON-serialisable dict: ``targets`` `(T,)`, ``mean_cost_per_step`` `(T,)` (over steps and
@@ -196,7 +198,7 @@ def evaluate_generalisation(
         ``rollouts``, ``horizon``, ``seed``, ``last_steps``, ``dt``.
     """
     targets = np.asarray(targets, dtype=np.float64).reshape(-1)
-    costs = rollout_costs(policy_fn, targets, rollouts, horizon, seed)  # (T, R, H)
+    costs = rollout_costs(policy_fn, targets, rollouts, horizon, seed, env_kwargs)  # (T, R, H)
     R, H = costs.shape[1:]
     last = min(H, int(round(2.0 / DT)) if last_steps is None else int(last_steps))
     per_rollout = costs.mean(2)  # (T, R)

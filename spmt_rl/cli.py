@@ -42,6 +42,8 @@ class Preset:
     #: one single-target agent per training target (paper's Experiment 3), ``trials`` each, tested with
     #: the controller of the nearest training target
     independent: bool = False
+    #: keyword arguments of ``gym.make`` (training and evaluation)
+    env_kwargs: dict = field(default_factory=dict)
 
 
 PRESETS: dict[str, Preset] = {
@@ -62,6 +64,13 @@ PRESETS: dict[str, Preset] = {
     "arm-stack": Preset(
         "SPMTLynxArm-v0", tuple(block_goal(j) for j in TRAIN_BLOCKS), (_B**2 / 4,) * 3, trials=16,
         policy="affine", horizon=10, agent_kwargs={"policy_iters": 150},
+    ),
+    # the same with a cost width of b instead of 2 b: the fixed points at the training blocks must be
+    # precise for the affine map to extrapolate to block 6 (an exact fit at blocks 2, 4, 5 misses block 6
+    # by 1.4 mm; a 0.7 mm bias at blocks 4 and 5 grows to centimetres there)
+    "arm-stack-narrow": Preset(
+        "SPMTLynxArm-v0", tuple(block_goal(j) for j in TRAIN_BLOCKS), (_B**2 / 4,) * 3, trials=16,
+        policy="affine", horizon=10, agent_kwargs={"policy_iters": 150}, env_kwargs={"cost_width": _B},
     ),
     # the baseline: one independently trained affine controller per block, 10 trials each (paper: 50 in all)
     **{
@@ -117,7 +126,7 @@ def _sub_run(run_dir: Path, tau) -> Path:
 def _train_one(p: Preset, run_dir: Path, targets: list, trials: int, seed: int, progress: bool, overrides: dict):
     from spmt_rl.agents.spmt_pilco import SPMTPILCO
 
-    env = _make_env(p.env_id)
+    env = _make_env(p.env_id, **p.env_kwargs)
     ckpt = run_dir / "checkpoint.pt"
     if ckpt.exists():
         log.info("resuming %s", ckpt)
@@ -155,17 +164,18 @@ def evaluate(run_dir: Path, rollouts: int = 10, seed: int = 12345, generalisatio
     if preset["env_id"] == "SPMTLynxArm-v0":
         from spmt_rl.arm_experiment import evaluate_arm
 
-        return evaluate_arm(run_dir, rollouts, seed)
+        return evaluate_arm(run_dir, rollouts, seed, env=_make_env(preset["env_id"], **preset.get("env_kwargs", {})))
     from spmt_rl.cartpole_experiment import agent_policy, evaluate_generalisation, nearest_controller_policy
 
-    env = _make_env(preset["env_id"])
+    env = _make_env(preset["env_id"], **preset.get("env_kwargs", {}))
     agents = _load_agents(run_dir, preset, env)
     policy = nearest_controller_policy(agents) if preset.get("independent") else agent_policy(agents[0])
     agent = agents[0]
     H = agent.config.horizon
     last = max(1, int(round(2.0 / agent.spec.dt)))  # the last 2 s
     taus = np.concatenate([a.training_targets[:, 0] for a in agents])
-    at = evaluate_generalisation(policy, taus, rollouts, H, seed, last_steps=last)  # the same reduction
+    kw = preset.get("env_kwargs") or None
+    at = evaluate_generalisation(policy, taus, rollouts, H, seed, last_steps=last, env_kwargs=kw)  # same reduction
     results = {
         f"{tau:+.2f}": {
             "mean_cost_per_step": m, "stderr95": se if rollouts > 1 else None, "mean_cost_per_step_last_2s": tail,
@@ -196,14 +206,15 @@ def _generalisation(run_dir: Path, agents: list, policy, preset: dict, rollouts:
     agent = agents[0]
     H = agent.config.horizon
     taus = np.concatenate([a.training_targets[:, 0] for a in agents])
-    gen = evaluate_generalisation(policy, TEST_TARGETS, rollouts, H, seed)
+    kw = preset.get("env_kwargs") or None
+    gen = evaluate_generalisation(policy, TEST_TARGETS, rollouts, H, seed, env_kwargs=kw)
     tt = np.asarray(gen["targets"])
     cost = np.asarray(gen["mean_cost_per_step"])
     covered = np.abs(tt) <= 1.2 + 1e-9
     between = (tt > taus.min()) & (tt < taus.max()) & ~np.isclose(tt[:, None], taus[None]).any(1)
     near = agents[int(np.argmin(np.abs(taus + 0.5)))] if len(agents) > 1 else agent  # Exp. 3: the -0.5 controller
     pred = near.predict_trajectory(-0.5)
-    incurred = rollout_costs(policy, [-0.5], rollouts, H, seed + 10**6)[0]  # (R, H)
+    incurred = rollout_costs(policy, [-0.5], rollouts, H, seed + 10**6, kw)[0]  # (R, H)
     xi = np.asarray(agent.config.target_cov)
     sd = float(np.sqrt(xi[0, 0])) if xi[0, 0] > 0 else None
     hist = [h for a in agents for h in a.history]

@@ -1,6 +1,7 @@
 """SPMT-PILCO: policies, propagation against Monte Carlo, objective gradient, target selection,
 save/load, resuming, TensorBoard tags."""
 
+import json
 import math
 
 import gymnasium as gym
@@ -392,7 +393,6 @@ def test_corrupt_checkpoint_raises(tmp_path):
 
 
 def test_cli_train_evaluate_and_resume(tmp_path):
-    import json
 
     from spmt_rl.cli import main
 
@@ -416,6 +416,25 @@ def test_cli_train_evaluate_and_resume(tmp_path):
     assert res["name"] in table and "0.2399" not in table  # a tiny preset has no paper numbers
     assert main(["train", "--preset", "cartpole-tiny", "--run-dir", str(run), "--trials", "3", "--no-progress"]) == 0
     assert len(SPMTPILCO.load(run / "checkpoint.pt", gym.make("SPMTCartPole-v0")).rollouts) == 3
+
+
+def test_preset_env_kwargs_reach_training_and_evaluation(tmp_path, monkeypatch):
+    """A preset's ``env_kwargs`` build the env of training (the agent's cost comes from its spec) and of
+    the evaluation."""
+    from dataclasses import replace
+
+    from spmt_rl import cli
+
+    monkeypatch.setitem(cli.PRESETS, "tiny-wide", replace(cli.PRESETS["cartpole-tiny"], env_kwargs={"cost_width": 0.5}))
+    run = tmp_path / "run"
+    agent = cli.train("tiny-wide", run, trials=2, progress=False)
+    assert agent.spec.cost_width == 0.5
+    assert json.loads((run / "preset.json").read_text())["env_kwargs"] == {"cost_width": 0.5}
+    seen = []
+    original = cli._make_env
+    monkeypatch.setattr(cli, "_make_env", lambda env_id, **kw: seen.append(kw) or original(env_id, **kw))
+    cli.evaluate(run, rollouts=2)
+    assert seen == [{"cost_width": 0.5}]
 
 
 def _reference_step(prop: Propagator, m, S, xi):
@@ -495,8 +514,6 @@ def test_fast_step_equals_composition_of_public_transforms(cartpole_gp, kind, sq
 def test_cli_independent_controllers_nearest_target(tmp_path):
     """Experiment 3's plumbing: one single-target agent per training target in its own sub-run, each
     resumable, tested with the controller of the nearest training target."""
-    import json
-
     from spmt_rl.cli import main
 
     run = tmp_path / "exp3"
