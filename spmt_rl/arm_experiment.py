@@ -12,6 +12,12 @@ learned policy out 10 times for every block 2..6 (3 is interpolation, 6 extrapol
 
 :func:`evaluate_arm` writes ``results.json``, ``figures/distance.png`` (the Figure 6 analog) and the
 same figure to TensorBoard (``eval/distance``).
+
+:func:`affine_extrapolation` measures what any policy of the paper's class can reach at the test
+blocks: with ideal servos the held block comes to rest at ``FK(u)``, and at a fixed point ``x = tau``
+the affine policy commands ``u = sin(A1 tau + b)``, a sine of an affine function of the goal height. It
+fits that family exactly to the training blocks (many starts; every exact fit is one policy that an
+ideal learner could end with) and reports the resulting errors at every block.
 """
 
 from __future__ import annotations
@@ -22,7 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["TEST_BLOCKS", "TRAIN_BLOCKS", "block_goal", "block_of", "distance_figure", "evaluate_arm"]
+__all__ = [
+    "TEST_BLOCKS", "TRAIN_BLOCKS", "affine_extrapolation", "block_goal", "block_of", "distance_figure", "evaluate_arm",
+]
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +46,52 @@ def block_goal(block: int, tower_xy=(0.15, -0.06), b: float | None = None) -> tu
     if block < 2:
         raise ValueError(f"block must be >= 2 (block 1 is the tower's base), got {block}")
     return (float(tower_xy[0]), float(tower_xy[1]), (block - 0.5) * b)
+
+
+def affine_extrapolation(train_blocks=TRAIN_BLOCKS, test_blocks=TEST_BLOCKS, tower_xy=(0.15, -0.06),
+                         starts: int = 100, seed: int = 0, tol: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
+    """Errors at ``test_blocks`` of every exact fit of ``u = sin(a z + c)`` (the affine policy's command at
+    its fixed point ``x = tau``, ``z`` the goal height) to the goals of ``train_blocks``, with ideal servos.
+
+    Needs scipy (``least_squares``; in the ``dev`` extra).
+
+    Args:
+        train_blocks, test_blocks: block numbers (>= 2).
+        tower_xy: the tower's position (m).
+        starts: random starts of the fit (slopes ``N(0, 5)``, pre-squash offsets ``U(-1.2, 1.2)``).
+        seed: seed of those starts.
+        tol: a fit counts as exact when every training goal is met within ``tol`` m.
+
+    Returns:
+        ``errors``: `(n_fits, len(test_blocks))` distances (m) of ``FK(u)`` from the test goals, one row per
+        exact fit; ``params``: `(n_fits, 8)` the fits' ``(a, c)`` (the command is ``sin(a z + c)``).
+    """
+    from scipy.optimize import least_squares
+
+    from spmt_rl.envs import lynx_kinematics as kin
+
+    goals = {j: np.array(block_goal(j, tower_xy)) for j in set(train_blocks) | set(test_blocks)}
+
+    def command(p, z):
+        return np.sin(p[:4] * z + p[4:])
+
+    def rest(p, j):
+        return kin.forward_kinematics(kin.action_to_angles(command(p, goals[j][2])))
+
+    def residual(p):
+        return np.concatenate([rest(p, j) - goals[j] for j in train_blocks])
+
+    rng = np.random.default_rng(seed)
+    base = np.arcsin(np.clip(kin.angles_to_action(np.array([np.arctan2(tower_xy[1], tower_xy[0]), 0, 0, 0]))[0], -1, 1))
+    fits, params = [], []
+    for _ in range(starts):
+        p0 = np.concatenate([rng.normal(0.0, 5.0, 4), rng.uniform(-1.2, 1.2, 4)])
+        p0[0], p0[4] = 0.0, base  # the base angle does not change with the height
+        sol = least_squares(residual, p0)
+        if np.abs(sol.fun).max() < tol:
+            fits.append([np.linalg.norm(rest(sol.x, j) - goals[j]) for j in test_blocks])
+            params.append(sol.x)
+    return np.array(fits).reshape(-1, len(test_blocks)), np.array(params).reshape(-1, 8)
 
 
 def _se95(x: np.ndarray) -> list[float]:

@@ -65,3 +65,25 @@ def test_single_target_run_is_evaluated_on_its_own_block(env, tmp_path):
     agent = SPMTPILCO(env, [block_goal(3)], None, policy="affine", horizon=10, seed=0, progress=False)
     res = evaluate_arm(tmp_path, rollouts=1, agent=agent, env=env)
     assert list(res["blocks"]) == ["block3"] and res["blocks"]["block3"]["trained"]
+
+
+def test_affine_policy_class_cannot_reach_block_6_from_blocks_2_4_5():
+    """Every exact fit of the affine policy's fixed-point command to blocks 2, 4, 5 misses block 6 by more
+    than 2 cm with ideal servos (the README's issue-8 analysis), and the simulator agrees with the
+    kinematics the analysis uses: that command puts the block where FK says."""
+    from spmt_rl.arm_experiment import affine_extrapolation
+
+    errors, params = affine_extrapolation(starts=40, seed=1)
+    assert len(errors) >= 3
+    assert np.abs(errors[:, [0, 2, 3]]).max() < 1e-4  # blocks 2, 4, 5: exact
+    assert errors[:, 4].min() > 0.02  # block 6
+    best = params[np.argmin(errors[:, 4])]
+    env = gym.make("SPMTLynxArm-v0", servo_noise=False, depth_noise=False)
+    for block, expected in ((4, 0.0), (6, errors[:, 4].min())):
+        goal = np.array(block_goal(block))
+        u = np.sin(best[:4] * goal[2] + best[4:]).astype(np.float32)
+        env.reset(seed=0, options={"target": goal})
+        for _ in range(6):
+            _, _, _, _, info = env.step(u)
+        assert abs(info["true_distance"] - expected) < 1e-3
+    env.close()
