@@ -52,8 +52,12 @@ PRESETS: dict[str, Preset] = {
     "cartpole-single": Preset(
         "SPMTCartPole-v0", (0.0,), (0.0, 0.0, 0.0, 0.0), trials=15, agent_kwargs={"policy_iters": 150}
     ),
-    "cartpole-exp1": Preset("SPMTCartPole-v0", (-1.0, -0.5, 0.0, 0.5, 1.0), (0.1**2, 0.0, 0.0, 0.0), trials=20),
-    "cartpole-exp2": Preset("SPMTCartPole-v0", (-1.0, -0.5, 0.0, 0.5, 1.0), (0.0, 0.0, 0.0, 0.0), trials=20),
+    # 150 iterations here too: with 50 (seed 0, 17 trials) the policy was uneven across targets, 0.26-0.41 per
+    # step at the training targets and up to 0.92 at the unseen +0.3 m; with 150 0.34-0.37 and at most 0.37
+    "cartpole-exp1": Preset("SPMTCartPole-v0", (-1.0, -0.5, 0.0, 0.5, 1.0), (0.1**2, 0.0, 0.0, 0.0), trials=20,
+                            agent_kwargs={"policy_iters": 150}),
+    "cartpole-exp2": Preset("SPMTCartPole-v0", (-1.0, -0.5, 0.0, 0.5, 1.0), (0.0, 0.0, 0.0, 0.0), trials=20,
+                            agent_kwargs={"policy_iters": 150}),
     # five independent single-target controllers, 10 trials each (the single-target search settings)
     "cartpole-exp3": Preset(
         "SPMTCartPole-v0", (-1.0, -0.5, 0.0, 0.5, 1.0), (0.0, 0.0, 0.0, 0.0), trials=10,
