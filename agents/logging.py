@@ -3,7 +3,8 @@
 Tags: ``rollout/cost_sum``, ``rollout/predicted_cost_sum`` (and ``.../target_<i>``),
 ``rollout/target``, ``model/nll``, ``model/lengthscales/<output>/<input>``, ``model/noise/<output>``,
 ``policy/objective``, ``policy/lbfgs_iterations``, ``time/model_fit_s``, ``time/policy_search_s``,
-``time/rollout_s``, ``targets/utility/<i>``, and a figure ``rollout/predicted_vs_incurred`` per trial.
+``time/rollout_s``, ``targets/utility/<i>``, with restarts ``policy/restart_objective/<k>`` (search ``k``,
+0 the first), and a figure ``rollout/predicted_vs_incurred`` per trial.
 """
 
 from __future__ import annotations
@@ -55,6 +56,8 @@ def log_trial(writer, agent: SPMTPILCO, rec: dict[str, Any], predicted: dict[str
     for tag, value in scalars.items():
         if value is not None:
             writer.add_scalar(tag, float(value), step)
+    for k, v in enumerate(rec.get("policy_restart_objectives") or ()):
+        writer.add_scalar(f"policy/restart_objective/{k}", float(v), step)
     if rec.get("utilities") is not None:
         for i, u in enumerate(rec["utilities"]):
             writer.add_scalar(f"targets/utility/{i}", float(u), step)

@@ -270,6 +270,25 @@ def test_tensorboard_tags_are_written(learned):
     assert "config/text_summary" in acc.Tags()["tensors"]
 
 
+def test_restart_objectives_are_logged(learned):
+    from spmt_rl.agents.logging import log_trial
+
+    agent, _ = learned
+
+    class Writer:
+        def __init__(self):
+            self.scalars = {}
+
+        def add_scalar(self, tag, value, step):
+            self.scalars[tag] = (value, step)
+
+    w = Writer()
+    rec = {**agent.history[-1], "policy_restart_objectives": [3.0, 2.5]}
+    log_trial(w, agent, rec, None)
+    assert w.scalars["policy/restart_objective/0"] == (3.0, rec["trial"])
+    assert w.scalars["policy/restart_objective/1"] == (2.5, rec["trial"])
+
+
 def test_save_load_round_trip_gives_identical_predictions(learned, tmp_path):
     agent, _ = learned
     agent.save(tmp_path / "agent.pt")
