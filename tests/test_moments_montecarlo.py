@@ -174,27 +174,23 @@ def test_gp_rank_deficient_input_matches_monte_carlo_and_expected_jacobian():
 
 
 # ------------------------------------------------------------------------------- cheap transforms
+SQUASHES = {  # name -> (transform, the function it takes moments of)
+    "sin": (sin_moments, torch.sin),
+    "sat": (sat_moments, lambda a: (9 * torch.sin(a) + torch.sin(3 * a)) / 8),
+}
+
+
+@pytest.mark.parametrize("name", list(SQUASHES))
 @pytest.mark.parametrize("d, k, seed", [(1, 1, 0), (4, 2, 1), (10, 4, 2)])
-def test_sin_moments_match_monte_carlo(d, k, seed):
+def test_squash_moments_match_monte_carlo(name, d, k, seed):
+    transform, fn = SQUASHES[name]
     g = torch.Generator().manual_seed(seed)
     mean, cov, factor = _gaussian(g, d, scale=1.2)
     idx = torch.randperm(d, generator=g)[:k]
     scale = 1 + 2 * _rand(g, k)
-    M, V, C = sin_moments(mean, cov, idx, scale)
+    M, V, C = transform(mean, cov, idx, scale)
     x = _samples(g, mean, factor)
-    assert_moments_mc(M, V, C, x, scale * torch.sin(x[:, idx]))
-
-
-@pytest.mark.parametrize("d, k, seed", [(1, 1, 0), (4, 2, 1), (10, 4, 2)])
-def test_sat_moments_match_monte_carlo(d, k, seed):
-    g = torch.Generator().manual_seed(seed)
-    mean, cov, factor = _gaussian(g, d, scale=1.2)
-    idx = torch.randperm(d, generator=g)[:k]
-    scale = 1 + 2 * _rand(g, k)
-    M, V, C = sat_moments(mean, cov, idx, scale)
-    x = _samples(g, mean, factor)
-    a = x[:, idx]
-    assert_moments_mc(M, V, C, x, scale * (9 * torch.sin(a) + torch.sin(3 * a)) / 8)
+    assert_moments_mc(M, V, C, x, scale * fn(x[:, idx]))
 
 
 @pytest.mark.parametrize("d, k, seed", [(1, 1, 0), (3, 2, 1), (8, 3, 2)])

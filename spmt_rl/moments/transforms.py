@@ -138,13 +138,7 @@ def sin_moments(mean: Tensor, cov: Tensor, idx: Index, scale: float | Tensor = 1
     Returns:
         ``M: (..., K)``, ``V: (..., K, K)``, ``C: (..., D, K) = cov[x, y]`` (or ``S^{-1} C``).
     """
-    mean, cov = v.check_gaussian(mean, cov, validate=validate)
-    d = mean.shape[-1]
-    idx = v.check_index("idx", idx, d, mean.device)
-    sc = _scale(scale, idx.numel(), 1, mean, validate)
-    mu, var, jac = sin_core(mean[..., idx], cov[..., idx, :][..., idx], sc)
-    cs = _selector(idx, d, mean) * jac[..., None, :]
-    return mu, var, _finish(cov, cs, solved_cross)
+    return _elementwise(sin_core, mean, cov, idx, scale, solved_cross, validate)
 
 
 def sat_moments(mean: Tensor, cov: Tensor, idx: Index, scale: float | Tensor = 1.0, *,
@@ -155,11 +149,16 @@ def sat_moments(mean: Tensor, cov: Tensor, idx: Index, scale: float | Tensor = 1
     :func:`sin_moments`): bounded by ``scale`` like the plain sine but flatter near its peaks, so a
     bang-bang control needs a less precise pre-squash value. Arguments and returns as in :func:`sin_moments`.
     """
+    return _elementwise(sat_core, mean, cov, idx, scale, solved_cross, validate)
+
+
+def _elementwise(core, mean: Tensor, cov: Tensor, idx: Index, scale, solved_cross: bool, validate: bool):
+    """A transform ``y_k = g(x[idx_k])`` from its kernel ``core(mi, sii, scale) -> (M, V, diag E[dy/dx])``."""
     mean, cov = v.check_gaussian(mean, cov, validate=validate)
     d = mean.shape[-1]
     idx = v.check_index("idx", idx, d, mean.device)
     sc = _scale(scale, idx.numel(), 1, mean, validate)
-    mu, var, jac = sat_core(mean[..., idx], cov[..., idx, :][..., idx], sc)
+    mu, var, jac = core(mean[..., idx], cov[..., idx, :][..., idx], sc)
     cs = _selector(idx, d, mean) * jac[..., None, :]
     return mu, var, _finish(cov, cs, solved_cross)
 
