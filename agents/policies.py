@@ -10,7 +10,7 @@ same for ``tau - x``. For the cart-pole that is
 
 Each policy gives its pre-squash output's moments for a Gaussian input (the ``(M, V, S^{-1}C)``
 contract of :mod:`spmt_rl.moments`), and its deterministic value for real rollouts; the squash is
-applied by the caller (:func:`squash_moments`, :meth:`Policy.act`), so both paths share it.
+applied by the caller (:meth:`Policy.squash_core` in the propagation, :meth:`Policy.act` in rollouts).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import torch
 from gpytorch.constraints import Positive
 from torch import Tensor, nn
 
-from spmt_rl.moments import affine_moments, gp_moments_prepared, prepare_gp, sat_moments, sin_moments
+from spmt_rl.moments import affine_moments, gp_moments_prepared, prepare_gp
 from spmt_rl.moments.transforms import sat_core, sin_core
 from spmt_rl.spec import GoalEnvSpec
 
@@ -97,12 +97,6 @@ class Policy(nn.Module):
     def squash_core(self, mi: Tensor, sii: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """The squash's ``(M, V, diagonal of E[du/dv])`` for ``v ~ N(mi (..., F), sii (..., F, F))`` (no checks)."""
         return (sat_core if self.squash == "sat" else sin_core)(mi, sii, self.u_max)
-
-
-def squash_moments(mean: Tensor, cov: Tensor, u_max: Tensor, squash: str = "sin") -> tuple[Tensor, Tensor, Tensor]:
-    """``u = u_max * squash(v)`` for ``v ~ N(mean (..., F), cov)``: ``(M, V, S^{-1}C)`` (MATH section 2)."""
-    fn = sat_moments if squash == "sat" else sin_moments
-    return fn(mean, cov, list(range(mean.shape[-1])), u_max, solved_cross=True, validate=False)
 
 
 class AffinePolicy(Policy):
