@@ -49,8 +49,11 @@ class Preset:
 PRESETS: dict[str, Preset] = {
     # 150 L-BFGS iterations per policy search, as PILCO's cart-pole (opt.length = 150): with 50, two of
     # four seeds stalled or stayed brittle within 15 trials
+    # one restart per search: without, seeds 1-3 of 5 settled in a slow swing-up (0.30 per step); with it,
+    # seeds 1 and 2 found the fast one at trial 2 (0.19 per step)
     "cartpole-single": Preset(
-        "SPMTCartPole-v0", (0.0,), (0.0, 0.0, 0.0, 0.0), trials=15, agent_kwargs={"policy_iters": 150}
+        "SPMTCartPole-v0", (0.0,), (0.0, 0.0, 0.0, 0.0), trials=15,
+        agent_kwargs={"policy_iters": 150, "policy_restarts": 1},
     ),
     # 150 iterations here too: with 50 (seed 0, 17 trials) the policy was uneven across targets, 0.26-0.41 per
     # step at the training targets and up to 0.92 at the unseen +0.3 m; with 150 0.34-0.37 and at most 0.37
