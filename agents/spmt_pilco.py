@@ -128,6 +128,9 @@ class SPMTPILCO:
         )  # fmt: skip
         if self.config.target_selection not in TARGET_STRATEGIES:
             raise ValueError(f"target_selection must be one of {TARGET_STRATEGIES}")
+        if self.config.policy_restarts < 0 or not self.config.restart_noise >= 0:
+            raise ValueError("policy_restarts and restart_noise must be >= 0, got "
+                             f"{self.config.policy_restarts} and {self.config.restart_noise}")
         self.env, self.spec = env, spec
         self.log_dir = Path(log_dir) if log_dir is not None else None
         self.progress = progress

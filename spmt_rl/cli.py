@@ -72,9 +72,8 @@ PRESETS: dict[str, Preset] = {
         "SPMTLynxArm-v0", tuple(block_goal(j) for j in TRAIN_BLOCKS), (_B**2 / 4,) * 3, trials=16,
         policy="affine", horizon=10, agent_kwargs={"policy_iters": 150},
     ),
-    # the same with a cost width of b instead of 2 b: the fixed points at the training blocks must be
-    # precise for the affine map to extrapolate to block 6 (an exact fit at blocks 2, 4, 5 misses block 6
-    # by 1.4 mm; a 0.7 mm bias at blocks 4 and 5 grows to centimetres there)
+    # the same with a cost width of b instead of 2 b, tried for more precise fixed points at the training
+    # blocks; it did not help (seed 0: 1.0, 1.4, 1.8, 2.4, 4.3 cm at blocks 2-6; README, block stacking)
     "arm-stack-narrow": Preset(
         "SPMTLynxArm-v0", tuple(block_goal(j) for j in TRAIN_BLOCKS), (_B**2 / 4,) * 3, trials=16,
         policy="affine", horizon=10, agent_kwargs={"policy_iters": 150}, env_kwargs={"cost_width": _B},

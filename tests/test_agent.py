@@ -72,6 +72,8 @@ def test_sat_squash_policy_acts_within_bounds_and_round_trips(tmp_path):
     assert SPMTPILCO.load(tmp_path / "a.pt", env).policy.squash == "sat"
     with pytest.raises(ValueError, match="squash"):
         SPMTPILCO(env, [0.0], squash="tanh", progress=False)
+    with pytest.raises(ValueError, match="policy_restarts"):
+        SPMTPILCO(env, [0.0], policy_restarts=-1, progress=False)
 
 
 def test_policy_features_are_named_from_the_spec():
