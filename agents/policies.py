@@ -28,7 +28,15 @@ from spmt_rl.spec import GoalEnvSpec
 __all__ = ["AffinePolicy", "Policy", "PolicyFeatures", "RBFPolicy", "make_policy"]
 
 _DT = torch.float64
-SQUASHES = ("sin", "sat")
+
+
+def _gsat(v: Tensor) -> Tensor:
+    return (9 * torch.sin(v) + torch.sin(3 * v)) / 8
+
+
+#: name -> (the map applied to a point, the moments kernel ``core(mi, sii, scale)``)
+_SQUASH = {"sin": (torch.sin, sin_core), "sat": (_gsat, sat_core)}
+SQUASHES = tuple(_SQUASH)
 
 
 class PolicyFeatures:
@@ -89,14 +97,11 @@ class Policy(nn.Module):
 
     def act(self, state: Tensor, target_state: Tensor) -> Tensor:
         """Deterministic controls `(..., F)` in ``[-u_max, u_max]`` for states and targets `(..., D)`."""
-        v = self.pre_squash(self.features(state, target_state))
-        if self.squash == "sat":
-            return self.u_max * (9 * torch.sin(v) + torch.sin(3 * v)) / 8
-        return self.u_max * torch.sin(v)
+        return self.u_max * _SQUASH[self.squash][0](self.pre_squash(self.features(state, target_state)))
 
     def squash_core(self, mi: Tensor, sii: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """The squash's ``(M, V, diagonal of E[du/dv])`` for ``v ~ N(mi (..., F), sii (..., F, F))`` (no checks)."""
-        return (sat_core if self.squash == "sat" else sin_core)(mi, sii, self.u_max)
+        return _SQUASH[self.squash][1](mi, sii, self.u_max)
 
 
 class AffinePolicy(Policy):

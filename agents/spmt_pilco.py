@@ -319,9 +319,7 @@ class SPMTPILCO:
         finally:
             if bar is not None:
                 bar.close()
-        with torch.no_grad():
-            for p, v in zip(params, best["state"], strict=True):
-                p.copy_(v)
+        _assign(params, best["state"])
         iters = int(opt.state[opt._params[0]].get("n_iter", 0))
         return {"objective": best["loss"], "iterations": iters, "evaluations": best["evals"]}
 
@@ -340,9 +338,8 @@ class SPMTPILCO:
         best = [p.detach().clone() for p in params]
         objectives = [out["objective"]]
         for _ in range(cfg.policy_restarts):
-            with torch.no_grad():
-                for p, v in zip(params, best, strict=True):
-                    p.copy_(v + cfg.restart_noise * torch.randn(v.shape, generator=self.generator, dtype=v.dtype))
+            noise = [cfg.restart_noise * torch.randn(v.shape, generator=self.generator, dtype=v.dtype) for v in best]
+            _assign(params, [v + e for v, e in zip(best, noise, strict=True)])
             res = self.optimize_policy()
             objectives.append(res["objective"])
             out["iterations"] += res["iterations"]
@@ -350,9 +347,7 @@ class SPMTPILCO:
             if res["objective"] < out["objective"]:
                 out["objective"] = res["objective"]
                 best = [p.detach().clone() for p in params]
-        with torch.no_grad():
-            for p, v in zip(params, best, strict=True):
-                p.copy_(v)
+        _assign(params, best)
         out["restart_objectives"] = objectives
         return out
 
@@ -545,6 +540,13 @@ class SPMTPILCO:
 
 
 # --------------------------------------------------------------------------------- helpers
+def _assign(params: list[torch.Tensor], values: list[torch.Tensor]) -> None:
+    """Copy ``values`` into the parameters ``params`` (outside autograd)."""
+    with torch.no_grad():
+        for p, v in zip(params, values, strict=True):
+            p.copy_(v)
+
+
 def _progress(enabled: bool, **kwargs):
     if not enabled:
         return None

@@ -36,9 +36,10 @@ log = logging.getLogger(__name__)
 
 TRAIN_BLOCKS = (2, 4, 5)
 TEST_BLOCKS = (2, 3, 4, 5, 6)
+TOWER_XY = (0.15, -0.06)  #: the tower's position on the table (m), as in ``SPMTLynxArm-v0``
 
 
-def block_goal(block: int, tower_xy=(0.15, -0.06), b: float | None = None) -> tuple[float, float, float]:
+def block_goal(block: int, tower_xy=TOWER_XY, b: float | None = None) -> tuple[float, float, float]:
     """The goal of block ``block`` (>= 2): ``b`` above a tower of ``block - 1`` blocks."""
     from spmt_rl.envs.lynx_kinematics import BLOCK_SIZE
 
@@ -48,7 +49,7 @@ def block_goal(block: int, tower_xy=(0.15, -0.06), b: float | None = None) -> tu
     return (float(tower_xy[0]), float(tower_xy[1]), (block - 0.5) * b)
 
 
-def affine_extrapolation(train_blocks=TRAIN_BLOCKS, test_blocks=TEST_BLOCKS, tower_xy=(0.15, -0.06),
+def affine_extrapolation(train_blocks=TRAIN_BLOCKS, test_blocks=TEST_BLOCKS, tower_xy=TOWER_XY,
                          starts: int = 100, seed: int = 0, tol: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
     """Errors at ``test_blocks`` of every exact fit of ``u = sin(a z + c)`` (the affine policy's command at
     its fixed point ``x = tau``, ``z`` the goal height) to the goals of ``train_blocks``, with ideal servos.

@@ -167,13 +167,13 @@ def evaluate(run_dir: Path, rollouts: int = 10, seed: int = 12345, generalisatio
     if not (run_dir / "preset.json").exists():
         raise FileNotFoundError(f"no preset.json in {run_dir} (not a run directory of `spmt-rl train`)")
     preset = json.loads((run_dir / "preset.json").read_text())
+    env = _make_env(preset["env_id"], **preset.get("env_kwargs", {}))
     if preset["env_id"] == "SPMTLynxArm-v0":
         from spmt_rl.arm_experiment import evaluate_arm
 
-        return evaluate_arm(run_dir, rollouts, seed, env=_make_env(preset["env_id"], **preset.get("env_kwargs", {})))
+        return evaluate_arm(run_dir, rollouts, seed, env=env)
     from spmt_rl.cartpole_experiment import agent_policy, evaluate_generalisation, nearest_controller_policy
 
-    env = _make_env(preset["env_id"], **preset.get("env_kwargs", {}))
     agents = _load_agents(run_dir, preset, env)
     policy = nearest_controller_policy(agents) if preset.get("independent") else agent_policy(agents[0])
     agent = agents[0]
