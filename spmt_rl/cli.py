@@ -225,7 +225,8 @@ def _generalisation(run_dir: Path, agents: list, policy, preset: dict, rollouts:
     sd = float(np.sqrt(xi[0, 0])) if xi[0, 0] > 0 else None
     hist = [h for a in agents for h in a.history]
     res = {
-        "name": f"{preset['name']}-seed{agent.config.seed}", "preset": preset["name"], "seed": agent.config.seed,
+        "name": run_dir.name, "preset": preset["name"], "seed": agent.config.seed,
+        "config": {k: v for k, v in asdict(agent.config).items() if k not in ("seed", "training_targets")},
         "trials": sum(len(a.rollouts) for a in agents),
         "experience_s": float(sum(len(r["states"]) for a in agents for r in a.rollouts) * agent.spec.dt),
         "training_targets": taus.tolist(), "target_cov": agent.config.target_cov,
@@ -322,7 +323,8 @@ def main(argv: list[str] | None = None) -> int:
         for tau, r in out.get("targets", {}).items():
             log.info(
                 "target %s: mean cost per step %.4f ± %s (95%%), last 2 s %.4f, swing-up %.1f s (median)",
-                tau, r["mean_cost_per_step"], r["stderr95"], r["mean_cost_per_step_last_2s"], r["swing_up_s"],
+                tau, r["mean_cost_per_step"], "n/a" if r["stderr95"] is None else f"{r['stderr95']:.4f}",
+                r["mean_cost_per_step_last_2s"], r["swing_up_s"],
             )  # fmt: skip
     return 0
 

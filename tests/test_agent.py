@@ -435,6 +435,11 @@ def test_cli_train_evaluate_and_resume(tmp_path):
 
     table = report([run])
     assert res["name"] in table and "0.2399" not in table  # a tiny preset has no paper numbers
+    # the run is named by its directory and carries the agent's settings, which tell experiments apart
+    assert res["name"] == "run" and res["preset"] == "cartpole-tiny" and "seed" not in res["config"]
+    cfg = SPMTPILCO.load(run / "checkpoint.pt", gym.make("SPMTCartPole-v0")).config
+    assert res["config"]["policy_iters"] == cfg.policy_iters
+    assert "cartpole-tiny" in table.split("experiment")[-1]  # the pooled table
     assert main(["train", "--preset", "cartpole-tiny", "--run-dir", str(run), "--trials", "3", "--no-progress"]) == 0
     assert len(SPMTPILCO.load(run / "checkpoint.pt", gym.make("SPMTCartPole-v0")).rollouts) == 3
 
