@@ -34,6 +34,7 @@ __all__ = [
     "TEST_TARGETS",
     "agent_policy",
     "aggregate_seeds",
+    "comparison_figure",
     "evaluate_generalisation",
     "figure3",
     "figure4",
@@ -297,6 +298,45 @@ def figure3(
     return fig
 
 
+def comparison_figure(groups: Sequence[dict[str, Any]], title: str = "", threshold: float = 0.3):
+    """Figure 3 with every experiment in one axes: the seed-averaged cost per step against the test target.
+
+    Each experiment (an :func:`aggregate_seeds` entry with ``seed_curves``) is a line through its
+    seed-averaged curve with a band from the best to the worst seed at each test target, its training
+    targets marked on the line. A dashed line marks ``threshold`` (the paper's "<= ~0.3 over the targets
+    covered by training").
+
+    Returns:
+        A matplotlib ``Figure``.
+
+    Raises:
+        ValueError: no entry has per-seed curves.
+    """
+    from matplotlib.figure import Figure
+
+    drawn = [g for g in groups if g.get("seed_curves")]
+    if not drawn:
+        raise ValueError("no experiment has per-target curves (results.json without 'generalisation')")
+    fig = Figure(figsize=(7.5, 4.0), dpi=100)
+    ax = fig.subplots()
+    for g in drawn:
+        tau = np.asarray(g["targets"], dtype=np.float64)
+        curves = np.asarray(g["seed_curves"], dtype=np.float64)
+        mean = curves.mean(0)
+        (line,) = ax.plot(tau, mean, marker=".", lw=1.5, label=f"{g['group']} ({g['n']} seed{'s' * (g['n'] > 1)})")
+        if g["n"] > 1:
+            ax.fill_between(tau, curves.min(0), curves.max(0), color=line.get_color(), alpha=0.2, lw=0)
+        train = np.asarray(g.get("training_targets") or [], dtype=np.float64).reshape(-1)
+        at = [int(np.argmin(np.abs(tau - t))) for t in train if np.abs(tau - t).min() < 1e-6]
+        ax.plot(tau[at], mean[at], ls="none", marker="o", mfc="none", ms=8, color=line.get_color(), gid="train")
+    ax.axhline(threshold, color="0.4", ls="--", lw=0.8)
+    ax.set(xlabel="test target cart position tau [m]", ylabel="mean cost per step (4 s)", ylim=(0, None),
+           title=title or "cost per step at the test targets (circles: training targets; band: seed range)")
+    ax.legend(loc="upper center", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
 def figure4(predicted_mean, predicted_var, incurred, dt: float, title: str = ""):
     """Figure 4: predicted expected cost per step (mean +- 1.96 sd) against the incurred cost.
 
@@ -395,7 +435,7 @@ def _group_key(row: dict[str, Any]) -> str:
 
     Runs of one preset made with different settings (e.g. ``--policy-restarts``) are different experiments.
     """
-    from agents.spmt_pilco import AgentConfig
+    from spmt_rl.agents.spmt_pilco import AgentConfig
 
     name = str(row.get("preset") or row.get("name", ""))
     config = row.get("config") or {}
@@ -417,8 +457,9 @@ def aggregate_seeds(rows: Sequence[dict[str, Any]], covered: float = 1.2) -> lis
     Returns:
         One dict per experiment, in first-seen order: ``group``, ``seeds``, ``n``; for each key of
         :data:`POOLED` the ``mean``, ``min`` and ``max`` over seeds (``{key}_mean`` ...; None where a run
-        lacks it); and, where every run has the same test targets, ``seed_mean_curve`` `(T,)` (the
-        per-target mean cost per step averaged over seeds), ``targets`` and ``max_seed_mean_covered`` (its
+        lacks it); and, where every run has the same test targets, ``targets`` `(T,)`, ``seed_curves``
+        `(n, T)` (each seed's mean cost per step per test target), ``seed_mean_curve`` `(T,)` (their
+        average over seeds), ``training_targets`` (of the first run) and ``max_seed_mean_covered`` (its
         maximum over ``|tau| <= covered``: the number the paper's "<= 0.3 at every covered target" is about).
 
     Raises:
@@ -432,7 +473,8 @@ def aggregate_seeds(rows: Sequence[dict[str, Any]], covered: float = 1.2) -> lis
         seeds = [r.get("seed") for r in runs]
         if len(set(seeds)) != len(seeds):
             raise ValueError(f"experiment {key!r} lists seed(s) more than once: {seeds}")
-        agg: dict[str, Any] = {"group": key, "seeds": seeds, "n": len(runs)}
+        agg: dict[str, Any] = {"group": key, "seeds": seeds, "n": len(runs),
+                               "training_targets": runs[0].get("training_targets")}
         for k in POOLED:
             vals = [r.get(k) for r in runs]
             ok = all(v is not None for v in vals)
@@ -444,9 +486,11 @@ def aggregate_seeds(rows: Sequence[dict[str, Any]], covered: float = 1.2) -> lis
         if all(g is not None for g in gens):
             tts = [np.asarray(g["targets"], dtype=np.float64) for g in gens]
             if all(t.shape == tts[0].shape and np.allclose(t, tts[0]) for t in tts):
-                curve = np.mean([np.asarray(g["mean_cost_per_step"], dtype=np.float64) for g in gens], axis=0)
+                curves = np.asarray([g["mean_cost_per_step"] for g in gens], dtype=np.float64)  # (n, T)
+                curve = curves.mean(0)
                 inside = np.abs(tts[0]) <= covered + 1e-9
                 agg["targets"] = tts[0].tolist()
+                agg["seed_curves"] = curves.tolist()
                 agg["seed_mean_curve"] = curve.tolist()
                 agg["max_seed_mean_covered"] = float(curve[inside].max()) if inside.any() else None
         out.append(agg)

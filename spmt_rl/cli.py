@@ -259,9 +259,10 @@ def _generalisation(run_dir: Path, agents: list, policy, preset: dict, rollouts:
     return res
 
 
-def report(run_dirs: list[Path]) -> str:
-    """The table of several runs' ``results.json`` beside the paper's numbers."""
-    from spmt_rl.cartpole_experiment import report_table
+def report(run_dirs: list[Path], figure: Path | None = None) -> str:
+    """The table of several runs' ``results.json`` beside the paper's numbers; with ``figure``, also the
+    seed-averaged cost curves of every experiment in one plot saved there (PNG)."""
+    from spmt_rl.cartpole_experiment import aggregate_seeds, comparison_figure, report_table
 
     rows = []
     for d in run_dirs:
@@ -269,6 +270,10 @@ def report(run_dirs: list[Path]) -> str:
         if not f.exists():
             raise FileNotFoundError(f"{f} not found: run `spmt-rl evaluate {d} --generalisation` first")
         rows.append(json.loads(f.read_text()))
+    if figure is not None:
+        figure.parent.mkdir(parents=True, exist_ok=True)
+        comparison_figure(aggregate_seeds(rows)).savefig(figure)
+        log.info("figure: %s", figure)
     return report_table(rows)
 
 
@@ -294,6 +299,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="cart-pole: also the paper's protocol (100 rollouts at -1.5, -1.4, ..., 1.5 m), figures")
     r = sub.add_parser("report", help="cart-pole runs' results beside the paper's numbers")
     r.add_argument("run_dirs", type=Path, nargs="+")
+    r.add_argument("--figure", type=Path, default=None,
+                   help="also save the experiments' seed-averaged cost curves in one plot (PNG)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     if args.command == "train":
@@ -312,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
         log.info("done: %d trials, last cost sum %.3f", len(agent.history), last["cost_sum"])
         log.info("logs and checkpoint in %s (tensorboard --logdir %s)", run_dir, run_dir)
     elif args.command == "report":
-        sys.stdout.write(report(args.run_dirs) + "\n")
+        sys.stdout.write(report(args.run_dirs, args.figure) + "\n")
     else:
         out = evaluate(args.run_dir, args.rollouts, generalisation=args.generalisation)
         if "generalisation" in out:

@@ -433,7 +433,8 @@ def test_cli_train_evaluate_and_resume(tmp_path):
         assert (run / "figures" / name).stat().st_size > 1000
     from spmt_rl.cli import report
 
-    table = report([run])
+    table = report([run], figure=tmp_path / "cmp" / "figure3_all.png")
+    assert (tmp_path / "cmp" / "figure3_all.png").stat().st_size > 1000
     assert res["name"] in table and "0.2399" not in table  # a tiny preset has no paper numbers
     # the run is named by its directory and carries the agent's settings, which tell experiments apart
     assert res["name"] == "run" and res["preset"] == "cartpole-tiny" and "seed" not in res["config"]

@@ -12,6 +12,7 @@ from spmt_rl.cartpole_experiment import (
     TEST_TARGETS,
     agent_policy,
     aggregate_seeds,
+    comparison_figure,
     evaluate_generalisation,
     figure3,
     figure4,
@@ -295,6 +296,31 @@ def test_aggregate_seeds_rejects_a_run_given_twice_and_tolerates_missing_numbers
     (g,) = aggregate_seeds([a, b])
     assert g["mean_cost_between_mean"] is None and "seed_mean_curve" not in g
     assert g["mean_cost_covered_mean"] == pytest.approx(0.3)
+
+
+def test_comparison_figure_draws_each_experiment_with_its_seed_range(tmp_path):
+    rows = [
+        dict(_run("cartpole-exp1", 0, 0.30, [0.9, 0.25, 0.35, 0.30, 0.9]), training_targets=[-1.0, 0.0, 1.0]),
+        dict(_run("cartpole-exp1", 1, 0.20, [0.7, 0.35, 0.25, 0.20, 0.1]), training_targets=[-1.0, 0.0, 1.0]),
+        dict(_run("cartpole-exp3", 0, 0.50, [0.9, 0.5, 0.5, 0.5, 0.9]), training_targets=[0.0]),
+    ]
+    fig = comparison_figure(aggregate_seeds(rows))
+    ax = fig.axes[0]
+    curves = [ln for ln in ax.get_lines() if ln.get_gid() is None and len(ln.get_xdata()) == 5]
+    np.testing.assert_allclose(curves[0].get_ydata(), [0.8, 0.30, 0.30, 0.25, 0.5])  # the seed average
+    np.testing.assert_allclose(curves[1].get_ydata(), [0.9, 0.5, 0.5, 0.5, 0.9])
+    marks = [ln for ln in ax.get_lines() if ln.get_gid() == "train"]
+    np.testing.assert_allclose(marks[0].get_xdata(), [-1.0, 0.0, 1.0])
+    np.testing.assert_allclose(marks[0].get_ydata(), [0.30, 0.30, 0.25])
+    np.testing.assert_allclose(marks[1].get_xdata(), [0.0])
+    assert len(ax.collections) == 1  # a seed band only where there are several seeds
+    band = ax.collections[0].get_paths()[0].vertices
+    assert band[:, 1].min() == pytest.approx(0.1) and band[:, 1].max() == pytest.approx(0.9)
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["cartpole-exp1 (2 seeds)", "cartpole-exp3 (1 seed)"]
+    fig.savefig(tmp_path / "f.png")
+    assert (tmp_path / "f.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="no experiment has per-target curves"):
+        comparison_figure([{"group": "x", "n": 1}])
 
 
 def test_swing_up_times_are_the_first_step_below_threshold():
