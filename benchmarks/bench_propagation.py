@@ -14,15 +14,15 @@ issue 9: the original MATLAB PILCO under GNU Octave takes 0.62 s there on this m
 Per case: median and minimum wall time of J + dJ over ``--repeats`` evaluations (after one warm-up),
 the minimum process CPU time of one evaluation (all threads; on a shared virtual machine this is less
 disturbed by other tenants than the wall time, and with ``--threads 1`` it compares versions fairly), the
-peak memory of one evaluation (tracemalloc cannot see torch's allocations, so: ``VmHWM`` of this
-process after resetting it through ``/proc/self/clear_refs``, glibc's mmap threshold pinned low so
-freed tensors go back to the OS), and the bound. The bound: the float64 GEMM rate and ``torch.exp``
-throughput are measured in the same run; one evaluation needs ``n_exp`` kernel exponentials (the
-``N x N`` matrices of the output pairs ``a <= b`` of the dynamics GP and of the RBF policy, formed
-in the forward and, for the GP's ``inv_kernel`` diagonal pairs, never again) and ``n_flop`` GEMM
-flops (the exponent GEMM ``2 N^2 (D + 2)``, the forward contractions and the backward's
-``2 N^2 (2 (D + 1))`` products per pair); ``bound_s = n_exp / exp_rate + n_flop / gemm_rate``
-and ``x_bound = time / bound_s``.
+peak memory of one evaluation (tracemalloc cannot see torch's allocations, so: ``VmHWM`` of this process after
+resetting it through ``/proc/self/clear_refs``, glibc's mmap threshold pinned low so freed tensors go back to
+the OS), and the bound. The bound: the float64 GEMM rate and ``torch.exp2`` throughput (the kernel's
+exponential; ``torch.exp``'s is printed beside it) are measured in the same run; one evaluation needs
+``n_exp`` kernel exponentials (the ``N x N`` matrices of the output pairs ``a <= b`` of the dynamics GP and of
+the RBF policy, formed in the forward and, for the GP's ``inv_kernel`` diagonal pairs, never again) and
+``n_flop`` GEMM flops (the exponent GEMM ``2 N^2 (D + 2)``, the forward contractions and the backward's
+``2 N^2 (2 (D + 1))`` products per pair); ``bound_s = n_exp / exp2_rate + n_flop / gemm_rate`` and
+``x_bound = time / bound_s``.
 
 Usage: ``python benchmarks/bench_propagation.py [--quick] [--repeats R] [--threads T] [--json FILE]``.
 """
@@ -127,14 +127,15 @@ def gemm_rate(threads: int) -> float:
     return reps * 2 * 1024**3 / (time.perf_counter() - t0)
 
 
-def exp_rate() -> float:
-    x = torch.rand(2**22, dtype=F64)
+def exp_rate(fn=torch.exp) -> float:
+    """Elements per second of ``fn`` (``torch.exp`` or ``torch.exp2``) on 4 M float64 values."""
+    x = -20 * torch.rand(2**22, dtype=F64)
     y = torch.empty_like(x)
-    torch.exp(x, out=y)
+    fn(x, out=y)
     reps = 10
     t0 = time.perf_counter()
     for _ in range(reps):
-        torch.exp(x, out=y)
+        fn(x, out=y)
     return reps * x.numel() / (time.perf_counter() - t0)
 
 
@@ -191,9 +192,11 @@ def main(argv=None) -> int:
         ctypes.CDLL("libc.so.6").mallopt(-3, 64 * 1024)  # M_MMAP_THRESHOLD
     except OSError:
         pass
-    gemm, expr = gemm_rate(torch.get_num_threads()), exp_rate()
+    # the kernel takes its exponentials as exp2 (spmt_rl.moments._kernel.LOG2E), so exp2's rate is the bound's
+    gemm, exp_plain, expr = gemm_rate(torch.get_num_threads()), exp_rate(torch.exp), exp_rate(torch.exp2)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs; "
-          f"float64 GEMM {gemm / 1e9:.1f} GFLOP/s, exp {expr / 1e9:.3f} G elements/s")
+          f"float64 GEMM {gemm / 1e9:.1f} GFLOP/s, exp2 {expr / 1e9:.3f} G elements/s "
+          f"(exp {exp_plain / 1e9:.3f}: {expr / exp_plain:.1f}x slower)")
     rows = []
     head = (f"{'case':<28} {'support':>7} {'time s':>8} {'min s':>8} {'cpu s':>7} {'peak MB':>8} {'exp (M)':>8} "
             f"{'GFLOP':>7} {'bound s':>8} {'x bound':>8}")
@@ -217,7 +220,7 @@ def main(argv=None) -> int:
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"torch": torch.__version__, "threads": torch.get_num_threads(), "gemm_flops": gemm,
-                       "exp_per_s": expr, "cases": rows}, fh, indent=2)
+                       "exp2_per_s": expr, "exp_per_s": exp_plain, "cases": rows}, fh, indent=2)
     return 0
 
 

@@ -6,7 +6,8 @@ For each output pair ``k = (a, b)`` the second moments of GP moment matching nee
     Q_k[i, j] = exp(alpha_k[i] + gamma_k[j] + P_k[i] . R_k[j]) = exp(p_k[i] . r_k[j])
 
 given as ``p = [P, alpha]`` and ``r = [R, gamma]`` (see :func:`spmt_rl.moments.gp._pair_factors`).
-``Q`` is ONE GEMM of the rows ``[P, alpha, 1]`` and ``[R, 1, gamma]`` and one in-place ``exp``.
+``Q`` is ONE GEMM of the rows ``[P, alpha, 1]`` and ``[R, 1, gamma]`` and one in-place ``exp`` (taken as
+``exp2`` of the exponent times ``log2 e``, see :data:`LOG2E`).
 
 Layout: everything is *pair-major*, ``p, r: (K, B, N, D + 1)`` for ``K`` pairs and ``B`` batch
 elements, with the ``E`` diagonal pairs ``(a, a)`` first (pair ``a`` is ``(a, a)``, see
@@ -34,6 +35,12 @@ Pairs = tuple[tuple[int, int], ...]
 
 # The N x N matrices of as many output pairs as fit in this many bytes are formed at once.
 _BLOCK_BYTES = 8 * 2**20
+
+# exp(x) = exp2(x log2 e): torch's float64 exp2 runs about 3x faster than its exp on this CPU (measured by
+# benchmarks/bench_propagation.py, which prints both rates); the scale is folded into the GEMM's left
+# factor, an O(N D) pass. The extra rounding (relative |x| 2^-53 at exponent x) is of the order of the
+# GEMM's own rounding of the exponent, so the result is as exact as the plain exp of the same GEMM.
+LOG2E = 1.4426950408889634
 
 
 def pair_order(e: int) -> Pairs:
@@ -82,7 +89,7 @@ class ExpPairContract(torch.autograd.Function):
             ones = pk.new_ones(pk.shape[:-1] + (1,))
             ba, bb = beta_a[k0:k1, None, :], beta_b[k0:k1, None, :]  # (G, 1, N)
             r_aug = torch.cat([rk[..., :d], ones, rk[..., d:]], -1)  # [R, 1, gamma]
-            q = torch.matmul(torch.cat([pk, ones], -1), r_aug.mT).exp_()  # (G, B, N, N)
+            q = torch.matmul(torch.cat([pk, ones], -1) * LOG2E, r_aug.mT).exp2_()  # (G, B, N, N)
             with_w = inv_kernel is not None and diag
             if not need_grad:
                 # row-vector form (x^T Q^T rather than Q x): the fast GEMM shape, as above
@@ -148,7 +155,7 @@ def _inv_kernel_grad(p: Tensor, r: Tensor, g2: Tensor, shape: torch.Size) -> Ten
     gw = p.new_zeros(shape)
     d = p.shape[-1] - 1
     for a in range(shape[0]):
-        q = torch.exp(p[a, ..., :d] @ r[a, ..., :d].mT + p[a, ..., d:] + r[a, ..., d:].mT)  # (B, N, N)
+        q = torch.exp2((p[a, ..., :d] * LOG2E) @ r[a, ..., :d].mT + LOG2E * (p[a, ..., d:] + r[a, ..., d:].mT))
         gw[a] = (g2[a][:, None, None] * q).sum(0)
     return gw
 
