@@ -77,19 +77,27 @@ class ExpPairContract(torch.autograd.Function):
                 need_grad: bool, symmetric_diagonal: bool = False):
         k_pairs, bsz, n, d1 = p.shape
         d = d1 - 1
+        f = _padded(d + 1)  # rows per block of products: [x, 1] padded with zero columns
         out1 = p.new_zeros(k_pairs, bsz)
         out2 = p.new_zeros(e, bsz)
-        # saved for the backward, transposed (columns along the last axis), each (2 (D + 1), N):
+        # saved for the backward, transposed (columns along the last axis), each (2 f, N), rows D + 1 .. f - 1
+        # of each half zero:
         #   per pair          uv  = [[beta_b R, beta_b]^T Q^T ; [beta_a P, beta_a]^T Q]
         #   per diagonal pair uvw = [[R, 1]^T (Q * W)^T ; [P, 1]^T (Q * W)]
-        uv = p.new_empty(k_pairs, bsz, 2 * (d + 1), n) if need_grad else None
-        uvw = p.new_empty(e, bsz, 2 * (d + 1), n) if need_grad and inv_kernel is not None else None
-        for k0, k1, diag in _groups(k_pairs, e, bsz * n * n * p.element_size()):
+        uv = p.new_empty(k_pairs, bsz, 2 * f, n) if need_grad else None
+        uvw = p.new_empty(e, bsz, 2 * f, n) if need_grad and inv_kernel is not None else None
+        groups = _groups(k_pairs, e, bsz * n * n * p.element_size())
+        # one workspace for every block's Q: a fresh multi-MB tensor per block costs page faults
+        # (first-touch of newly mapped memory) comparable to the block's GEMM
+        work = p.new_empty(max(k1 - k0 for k0, k1, _ in groups), bsz, n, n)
+        for k0, k1, diag in groups:
             pk, rk = p[k0:k1], r[k0:k1]
             ones = pk.new_ones(pk.shape[:-1] + (1,))
+            zeros = pk.new_zeros(pk.shape[:-1] + (f - d - 1,))
+            zk = pk.new_zeros(pk.shape[:-1] + (_padded(d + 2) - d - 2,))
             ba, bb = beta_a[k0:k1, None, :], beta_b[k0:k1, None, :]  # (G, 1, N)
-            r_aug = torch.cat([rk[..., :d], ones, rk[..., d:]], -1)  # [R, 1, gamma]
-            q = torch.matmul(torch.cat([pk, ones], -1) * LOG2E, r_aug.mT).exp2_()  # (G, B, N, N)
+            r_aug = torch.cat([rk[..., :d], ones, rk[..., d:], zk], -1)  # [R, 1, gamma, 0]
+            q = torch.matmul(torch.cat([pk, ones, zk], -1) * LOG2E, r_aug.mT, out=work[: k1 - k0]).exp2_()
             with_w = inv_kernel is not None and diag
             if not need_grad:
                 # row-vector form (x^T Q^T rather than Q x): the fast GEMM shape, as above
@@ -99,8 +107,8 @@ class ExpPairContract(torch.autograd.Function):
                     w_rows = inv_kernel[k0:k1].reshape(k1 - k0, 1, n * n)
                     out2[k0:k1] = torch.matmul(w_rows, q.view(k1 - k0, bsz, n * n).mT)[:, 0]
                 continue
-            r1 = r_aug[..., : d + 1]  # [R, 1]
-            p1 = torch.cat([pk[..., :d], ones], -1)  # [P, 1]
+            r1 = torch.cat([rk[..., :d], ones, zeros], -1)  # [R, 1, 0]
+            p1 = torch.cat([pk[..., :d], ones, zeros], -1)  # [P, 1, 0]
             sym = diag and symmetric_diagonal
             prods = _left_products(q, bb[..., None] * r1, ba[..., None] * p1, sym)
             uv[k0:k1] = prods
@@ -110,7 +118,7 @@ class ExpPairContract(torch.autograd.Function):
                 prods_w = _left_products(q, r1, p1, sym)
                 uvw[k0:k1] = prods_w
                 out2[k0:k1] = prods_w[..., d, :].sum(-1)
-        ctx.e = e
+        ctx.e, ctx.f = e, f
         ctx.has_w = inv_kernel is not None
         if need_grad:
             ctx.save_for_backward(p, r, beta_a, beta_b, inv_kernel, uv, uvw)
@@ -120,24 +128,31 @@ class ExpPairContract(torch.autograd.Function):
     @once_differentiable
     def backward(ctx, g1: Tensor, g2: Tensor):
         p, r, beta_a, beta_b, inv_kernel, uv, uvw = ctx.saved_tensors
-        e, d = ctx.e, p.shape[-1] - 1
+        e, f, d = ctx.e, ctx.f, p.shape[-1] - 1
         # (K, B, D + 1, N) each: rows [:D] pair with P (resp. R), row D with alpha (resp. gamma)
         gk = g1[..., None, None]
         left = gk * beta_a[:, None, None, :] * uv[:, :, : d + 1]
-        right = gk * beta_b[:, None, None, :] * uv[:, :, d + 1 :]
+        right = gk * beta_b[:, None, None, :] * uv[:, :, f : f + d + 1]
         if ctx.has_w:
             s2 = g2[..., None, None]  # (E, B, 1, 1)
             left[:e] += s2 * uvw[:, :, : d + 1]
-            right[:e] += s2 * uvw[:, :, d + 1 :]
+            right[:e] += s2 * uvw[:, :, f : f + d + 1]
         gp, gr = left.mT, right.mT  # (K, B, N, D + 1): [dP, dalpha] and [dR, dgamma]
         gba = gbb = gw = None
         if ctx.needs_input_grad[2]:
             gba = (g1[..., None] * uv[:, :, d]).sum(1)
         if ctx.needs_input_grad[3]:
-            gbb = (g1[..., None] * uv[:, :, 2 * d + 1]).sum(1)
+            gbb = (g1[..., None] * uv[:, :, f + d]).sum(1)
         if ctx.has_w and ctx.needs_input_grad[4]:
             gw = _inv_kernel_grad(p, r, g2, inv_kernel.shape)
         return gp, gr, gba, gbb, gw, None, None, None
+
+
+def _padded(columns: int) -> int:
+    """``columns`` rounded up to a multiple of 4: MKL's float64 GEMMs with 7 or 11 rows run at about half the
+    rate of those with 8 or 12 on this CPU (benchmarks/bench_propagation.py), so the kernel pads its
+    factors with zero columns."""
+    return -(-columns // 4) * 4
 
 
 def _left_products(q: Tensor, x_right: Tensor, x_left: Tensor, symmetric: bool) -> Tensor:
