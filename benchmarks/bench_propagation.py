@@ -14,9 +14,10 @@ issue 9: the original MATLAB PILCO under GNU Octave takes 0.62 s there on this m
 Per case: median and minimum wall time of J + dJ over ``--repeats`` evaluations (after one warm-up),
 the minimum process CPU time of one evaluation (all threads; on a shared virtual machine this is less
 disturbed by other tenants than the wall time, and with ``--threads 1`` it compares versions fairly), the
-peak memory of one evaluation (tracemalloc cannot see torch's allocations, so: ``VmHWM`` of this process after
-resetting it through ``/proc/self/clear_refs``, glibc's mmap threshold pinned low so freed tensors go back to
-the OS), and the bound. The bound: the float64 GEMM rate and ``torch.exp2`` throughput (the kernel's
+peak memory of one evaluation, measured before all timings (tracemalloc cannot see torch's allocations, so:
+``VmHWM`` of this process after resetting it through ``/proc/self/clear_refs``, with glibc set to return
+freed tensors to the OS; the timings then run with the allocator's steady state, see :func:`set_malloc`),
+and the bound. The bound: the float64 GEMM rate and ``torch.exp2`` throughput (the kernel's
 exponential; ``torch.exp``'s is printed beside it) are measured in the same run; one evaluation needs
 ``n_exp`` kernel exponentials (the ``N x N`` matrices of the output pairs ``a <= b`` of the dynamics GP and of
 the RBF policy, formed in the forward and, for the GP's ``inv_kernel`` diagonal pairs, never again) and
@@ -160,23 +161,47 @@ def peak_mb(fn) -> float:
     return _status_mb("VmHWM") - base
 
 
-def run_case(case: Case, repeats: int, gemm: float, expr: float) -> dict:
+def prepare_case(case: Case):
+    """The case's agent and a function doing one J + dJ, warmed up once."""
     agent = make_agent(case)
     prop = agent._propagator()
     evaluate(agent, prop)  # warm-up
+    return agent, (lambda: evaluate(agent, prop))
+
+
+def time_case(case: Case, agent, one_eval, repeats: int, gemm: float, expr: float) -> dict:
     times, cpu = [], []
     for _ in range(repeats):
         t0, c0 = time.perf_counter(), time.process_time()
-        loss = evaluate(agent, prop)
+        loss = one_eval()
         times.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
     t = statistics.median(times)
-    mem = peak_mb(lambda: evaluate(agent, prop))
     n_exp, n_flop = counts(agent)
     bound = n_exp / expr + n_flop / gemm
     return {**asdict(case), "support": int(agent.model.factors().support.shape[0]), "J": loss, "time_s": t,
-            "min_s": min(times), "cpu_s": min(cpu), "peak_mb": mem, "n_exp": n_exp, "n_flop": n_flop, "bound_s": bound,
+            "min_s": min(times), "cpu_s": min(cpu), "n_exp": n_exp, "n_flop": n_flop, "bound_s": bound,
             "x_bound": t / bound}
+
+
+def set_malloc(release: bool) -> None:
+    """glibc's allocator for the two phases (Linux; a no-op elsewhere).
+
+    ``release=True``: freed blocks of 64 KiB or more go back to the OS at once (``M_MMAP_THRESHOLD``), so a
+    ``VmHWM`` delta measures what one evaluation holds; but then every large tensor pays first-touch page
+    faults, which for a multi-MB ``Q`` block cost as much as its GEMM. ``release=False`` (for the timings):
+    blocks up to 32 MiB come from the heap and freed memory stays there (``M_TRIM_THRESHOLD`` 1 GiB), the
+    steady state glibc's adaptive thresholds reach in a long policy search.
+    """
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return
+    if release:
+        libc.mallopt(-3, 64 * 1024)  # M_MMAP_THRESHOLD
+    else:
+        libc.mallopt(-3, 32 * 2**20)
+        libc.mallopt(-1, 2**30)  # M_TRIM_THRESHOLD
 
 
 def main(argv=None) -> int:
@@ -188,21 +213,24 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    try:  # return freed memory to the OS, so that VmHWM deltas measure what one evaluation holds
-        ctypes.CDLL("libc.so.6").mallopt(-3, 64 * 1024)  # M_MMAP_THRESHOLD
-    except OSError:
-        pass
     # the kernel takes its exponentials as exp2 (spmt_rl.moments._kernel.LOG2E), so exp2's rate is the bound's
     gemm, exp_plain, expr = gemm_rate(torch.get_num_threads()), exp_rate(torch.exp), exp_rate(torch.exp2)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs; "
           f"float64 GEMM {gemm / 1e9:.1f} GFLOP/s, exp2 {expr / 1e9:.3f} G elements/s "
-          f"(exp {exp_plain / 1e9:.3f}: {expr / exp_plain:.1f}x slower)")
+          f"(exp {exp_plain / 1e9:.3f}; exp2/exp = {expr / exp_plain:.2f})")
     rows = []
     head = (f"{'case':<28} {'support':>7} {'time s':>8} {'min s':>8} {'cpu s':>7} {'peak MB':>8} {'exp (M)':>8} "
             f"{'GFLOP':>7} {'bound s':>8} {'x bound':>8}")
     print(head)
-    for case in QUICK if args.quick else CASES:
-        r = run_case(case, args.repeats, gemm, expr)
+    cases = QUICK if args.quick else CASES
+    set_malloc(release=True)  # memory first (see there)
+    prepared = []
+    for case in cases:
+        agent, one_eval = prepare_case(case)
+        prepared.append((agent, one_eval, peak_mb(one_eval)))
+    set_malloc(release=False)
+    for case, (agent, one_eval, peak) in zip(cases, prepared, strict=True):
+        r = {**time_case(case, agent, one_eval, args.repeats, gemm, expr), "peak_mb": peak}
         rows.append(r)
         print(f"{case.name:<28} {r['support']:>7} {r['time_s']:>8.3f} {r['min_s']:>8.3f} {r['cpu_s']:>7.3f} "
               f"{r['peak_mb']:>8.1f} {r['n_exp'] / 1e6:>8.1f} {r['n_flop'] / 1e9:>7.2f} {r['bound_s']:>8.3f} "
