@@ -150,8 +150,13 @@ def _status_mb(key: str) -> float:
 
 
 def peak_mb(fn) -> float:
-    """Peak resident-memory increase of ``fn()`` (Linux; NaN elsewhere)."""
+    """Peak resident-memory increase of ``fn()`` (Linux; NaN elsewhere).
+
+    Free heap memory is handed back first (``malloc_trim``), so that what ``fn`` allocates is counted even
+    where an earlier case left freed blocks in the heap that ``fn`` would otherwise reuse unseen.
+    """
     try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
         with open("/proc/self/clear_refs", "w") as fh:
             fh.write("5")
     except OSError:
