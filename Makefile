@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 PIP := $(VENV)/bin/pip
 STAMP := $(VENV)/.installed
 
-.PHONY: install test test-slow lint bench train tensorboard clean
+.PHONY: install test test-slow lint bench train experiments report tensorboard clean
 
 install: $(STAMP)
 
@@ -39,6 +39,28 @@ train: install
 	$(VENV)/bin/spmt-rl evaluate $(RUN) --rollouts 100
 	@echo "checkpoint, TensorBoard logs (per-trial predicted-vs-incurred cost figures): $(RUN)"
 	@echo "evaluation: $(RUN)/evaluation.json;  view with: make tensorboard"
+
+# Issue 6: the paper's three cart-pole experiments, SEEDS seeds each, one policy-search restart per trial
+# (what put the single-target seeds on the fast swing-up). Each run trains (resuming from its checkpoint),
+# then evaluates by the paper's protocol; `make -j2 experiments` keeps both cores busy, and an interrupted
+# campaign continues where it stopped. Several hours per five-target run on a 2-core machine.
+SEEDS ?= 0 1 2
+EXPERIMENTS := $(foreach e,exp1 exp2 exp3,$(foreach s,$(SEEDS),cartpole-$(e)-restart1-seed$(s)))
+.PHONY: $(EXPERIMENTS)
+experiments: $(EXPERIMENTS)
+	$(MAKE) report
+
+$(EXPERIMENTS): install
+	$(VENV)/bin/spmt-rl train --preset $(firstword $(subst -restart1-, ,$@)) --seed $(lastword $(subst seed, ,$@)) \
+		--policy-restarts 1 --threads 1 --no-progress --run-dir runs/$@ >> runs/$@.log 2>&1
+	$(VENV)/bin/spmt-rl evaluate runs/$@ --rollouts 100 --generalisation >> runs/$@.log 2>&1
+	@echo "$@: runs/$@/results.json, runs/$@/figures/"
+
+# the pooled table beside the paper's numbers and the seed-averaged Figure 3 of every finished run
+FINISHED = $(patsubst %/results.json,%,$(wildcard $(addsuffix /results.json,$(addprefix runs/,$(EXPERIMENTS)))))
+report: install
+	$(if $(FINISHED),$(VENV)/bin/spmt-rl report $(FINISHED) --figure docs/figures/comparison.png,\
+		@echo "no evaluated runs yet (runs/cartpole-exp*-restart1-seed*/results.json); see make experiments")
 
 tensorboard: install
 	$(VENV)/bin/tensorboard --logdir runs
