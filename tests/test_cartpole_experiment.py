@@ -327,3 +327,20 @@ def test_swing_up_times_are_the_first_step_below_threshold():
     costs = np.array([[1.0, 0.9, 0.4, 0.6, 0.1], [1.0, 1.0, 1.0, 1.0, 0.7], [0.2, 1.0, 1.0, 1.0, 1.0]])
     np.testing.assert_allclose(swing_up_times(costs), [0.3, np.inf, 0.1])
     assert swing_up_times(costs[None]).shape == (1, 3)
+
+
+def test_cartpole_presets_are_the_papers_experiments_with_one_search_setting():
+    """Experiments 1-3 (paper section 5.1): the same five targets and budgets as the paper, Xi only in
+    Experiment 1, and one policy-search setting for all three, so that their comparison is fair."""
+    from spmt_rl.cli import PRESETS
+
+    e1, e2, e3 = (PRESETS[f"cartpole-exp{k}"] for k in (1, 2, 3))
+    for p in (e1, e2, e3):
+        assert p.env_id == "SPMTCartPole-v0" and p.policy == "rbf" and p.horizon == 40
+        assert sorted(p.training_targets) == [-1.0, -0.5, 0.0, 0.5, 1.0]
+        assert p.agent_kwargs == e1.agent_kwargs
+    assert e1.target_cov_diag == (0.1**2, 0.0, 0.0, 0.0)
+    assert e2.target_cov_diag == e3.target_cov_diag == (0.0, 0.0, 0.0, 0.0)
+    assert (e1.trials, e2.trials, e3.trials) == (20, 20, 10)
+    assert not e1.independent and not e2.independent and e3.independent
+    assert e1.agent_kwargs == {"policy_iters": 150, "policy_restarts": 1}
