@@ -58,8 +58,8 @@ PRESETS: dict[str, Preset] = {
     # 150 iterations here too: with 50 (seed 0, 17 trials) the policy was uneven across targets, 0.26-0.41 per
     # step at the training targets and up to 0.92 at the unseen +0.3 m; with 150 0.34-0.37 and at most 0.37
     # and one restart per search: without, the policy stayed on a slow swing-up (0.32-0.37 per step at the
-    # training targets after 20 trials); with it, seeds 0 and 1 rolled out at 0.21-0.23 per step from trial 5
-    # on (README, five targets)
+    # training targets after 20 trials); with it, seeds 0 and 1 at 17 trials (68 s) cost 0.20-0.24 per step at
+    # every training target over 100 test rollouts (README, five targets)
     "cartpole-exp1": Preset("SPMTCartPole-v0", (-1.0, -0.5, 0.0, 0.5, 1.0), (0.1**2, 0.0, 0.0, 0.0), trials=20,
                             agent_kwargs={"policy_iters": 150, "policy_restarts": 1}),
     "cartpole-exp2": Preset("SPMTCartPole-v0", (-1.0, -0.5, 0.0, 0.5, 1.0), (0.0, 0.0, 0.0, 0.0), trials=20,
