@@ -40,8 +40,8 @@ train: install
 	@echo "checkpoint, TensorBoard logs (per-trial predicted-vs-incurred cost figures): $(RUN)"
 	@echo "evaluation: $(RUN)/evaluation.json;  view with: make tensorboard"
 
-# Issue 6: the paper's three cart-pole experiments, SEEDS seeds each, one policy-search restart per trial
-# (what put the single-target seeds on the fast swing-up). Each run trains (resuming from its checkpoint),
+# Issue 6: the paper's three cart-pole experiments, SEEDS seeds each, with the presets' search settings
+# (150 iterations, one restart per search; the run names say restart1). Each run trains (resuming from its checkpoint),
 # then evaluates by the paper's protocol; `make -j2 experiments` keeps both cores busy, and an interrupted
 # campaign continues where it stopped. Several hours per five-target run on a 2-core machine.
 SEEDS ?= 0 1 2
@@ -52,7 +52,7 @@ experiments: $(EXPERIMENTS)
 
 $(EXPERIMENTS): install
 	$(VENV)/bin/spmt-rl train --preset $(firstword $(subst -restart1-, ,$@)) --seed $(lastword $(subst seed, ,$@)) \
-		--policy-restarts 1 --threads 1 --no-progress --run-dir runs/$@ >> runs/$@.log 2>&1
+		--threads 1 --no-progress --run-dir runs/$@ >> runs/$@.log 2>&1
 	$(VENV)/bin/spmt-rl evaluate runs/$@ --rollouts 100 --generalisation >> runs/$@.log 2>&1
 	@echo "$@: runs/$@/results.json, runs/$@/figures/"
 

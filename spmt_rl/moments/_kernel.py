@@ -152,7 +152,7 @@ class ExpPairContract(torch.autograd.Function):
 
 def _padded(columns: int) -> int:
     """``columns`` rounded up to a multiple of 4: MKL's float64 GEMMs with 7 or 11 rows run at about half the
-    rate of those with 8 or 12 on this CPU (benchmarks/bench_propagation.py), so the kernel pads its
+    rate of those with 8 or 12 (timed in-process on this project's machine), so the kernel pads its
     factors with zero columns."""
     return -(-columns // 4) * 4
 
