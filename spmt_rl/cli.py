@@ -242,9 +242,9 @@ def _generalisation(run_dir: Path, agents: list, policy, preset: dict, rollouts:
     }  # fmt: skip
     figs = run_dir / "figures"
     figs.mkdir(parents=True, exist_ok=True)
-    f3 = figure3(gen, taus, target_sd=sd, title=f"{res['name']}: cost per step at the test targets")
+    f3 = figure3(gen, taus, target_sd=sd, title=f"{res['name']}\ncost per step at the test targets")
     f4 = figure4(pred["cost_mean"][0], pred["cost_var"][0], incurred, agent.spec.dt,
-                 title=f"{res['name']}: predicted vs incurred cost at tau = -0.5 m")  # fmt: skip
+                 title=f"{res['name']}\npredicted vs incurred cost at tau = -0.5 m")  # fmt: skip
     unseen = 0.3
     strip = filmstrip(policy, unseen, seed)
     f3.savefig(figs / "figure3.png")
