@@ -1,0 +1,103 @@
+"""Probe (issue 6): can other restarts leave the local optimum of Exp. 1 seed 2?
+
+Seed 2's policy swings up towards theta = -pi for tau < 0 and towards +pi for tau > 0 and fails at
+tau = 0 (objective 15.5 against 9 for seeds 0 and 1). This probe tries, on a copy of a checkpoint, the
+two restarts the protocol does not use, each followed by one L-BFGS search of ``--iters`` iterations:
+
+    fresh: a fresh random policy (``SPMTPILCO._new_policy`` with another seed), after refitting the GP
+           on all rollouts of the checkpoint;
+    noise: the checkpoint's policy plus NOISE * N(0, 1) on every parameter, with the checkpoint's GP.
+
+Usage (from the repository root)::
+
+    .venv/bin/python docs/probes/probe_restarts.py fresh CHECKPOINT --seeds 101 102
+    .venv/bin/python docs/probes/probe_restarts.py noise CHECKPOINT --noise 0.5 1.0
+
+The README's figures came from these two procedures, run as ad-hoc scripts whose output is kept beside
+this file (``probe_fresh_restarts.out``: seed 2 after trial 10; ``probe_restart_noise.out``: its final
+checkpoint, stopped after the first noise level).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import spmt_rl  # noqa: F401  (registers SPMTCartPole-v0)
+from spmt_rl.agents import SPMTPILCO
+from spmt_rl.agents.spmt_pilco import _assign
+
+
+def real_cost_sums(agent: SPMTPILCO, env, rollouts: int) -> np.ndarray:
+    """Mean real cost sum over ``rollouts`` episodes (env seeds 0, 1, ...) per training target."""
+    out = []
+    for tau in agent.training_targets[:, 0]:
+        sums = []
+        for seed in range(rollouts):
+            obs, _ = env.reset(seed=seed, options={"target": float(tau)})
+            total = 0.0
+            for _ in range(agent.config.horizon):
+                action = agent.act(obs["observation"], np.array([tau])).astype(np.float32)
+                obs, _, _, _, info = env.step(action)
+                total += info["cost"]
+            sums.append(total)
+        out.append(np.mean(sums))
+    return np.array(out)
+
+
+def show(tag: str, agent: SPMTPILCO, env, rollouts: int) -> None:
+    pred = agent.predict_trajectory(agent.training_targets)["cost_mean"].sum(-1)
+    line = f"{tag}: predicted {np.round(pred, 2)} mean {pred.mean():.2f}"
+    if rollouts:
+        line += f" real {np.round(real_cost_sums(agent, env, rollouts), 2)}"
+    print(line, flush=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("mode", choices=["fresh", "noise"])
+    ap.add_argument("checkpoint")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[101, 102], help="fresh: policy seeds")
+    ap.add_argument("--noise", type=float, nargs="+", default=[0.5, 1.0], help="noise: perturbation scales")
+    ap.add_argument("--iters", type=int, default=150, help="L-BFGS iterations per search")
+    ap.add_argument("--rollouts", type=int, default=5, help="real rollouts per target (fresh mode)")
+    args = ap.parse_args()
+    warnings.filterwarnings("ignore")
+    torch.set_num_threads(1)
+    env = gym.make("SPMTCartPole-v0")
+    agent = SPMTPILCO.load(args.checkpoint, env=env, progress=False)
+    print(f"{len(agent.rollouts)} rollouts, GP on {agent.model.num_data} transitions", flush=True)
+    if args.mode == "fresh":
+        t0 = time.perf_counter()
+        fit = agent.model.fit(*agent._dataset())
+        print(f"refit on {fit.num_data} transitions in {time.perf_counter() - t0:.0f} s", flush=True)
+        show("checkpoint policy", agent, env, args.rollouts)
+        for seed in args.seeds:
+            agent.config.seed = seed
+            agent.generator = torch.Generator().manual_seed(seed)
+            agent.policy = agent._new_policy()
+            t0 = time.perf_counter()
+            res = agent.optimize_policy(args.iters)
+            print(f"fresh seed {seed}: objective {res['objective']:.3f} after {res['iterations']} iterations, "
+                  f"{time.perf_counter() - t0:.0f} s", flush=True)
+            show(f"fresh seed {seed}", agent, env, args.rollouts)
+    else:
+        show("checkpoint policy", agent, env, 0)
+        params = [p for p in agent.policy.parameters() if p.requires_grad]
+        best = [p.detach().clone() for p in params]
+        gen = torch.Generator().manual_seed(7)
+        for scale in args.noise:
+            _assign(params, [v + scale * torch.randn(v.shape, generator=gen, dtype=v.dtype) for v in best])
+            t0 = time.perf_counter()
+            res = agent.optimize_policy(args.iters)
+            print(f"noise {scale}: objective {res['objective']:.3f}, {time.perf_counter() - t0:.0f} s", flush=True)
+            show(f"noise {scale}", agent, env, 0)
+
+
+if __name__ == "__main__":
+    main()
