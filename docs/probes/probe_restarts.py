@@ -31,30 +31,20 @@ import torch
 import spmt_rl  # noqa: F401  (registers SPMTCartPole-v0)
 from spmt_rl.agents import SPMTPILCO
 from spmt_rl.agents.spmt_pilco import _assign
+from spmt_rl.cartpole_experiment import agent_policy, rollout_costs
 
 
-def real_cost_sums(agent: SPMTPILCO, env, rollouts: int) -> np.ndarray:
-    """Mean real cost sum over ``rollouts`` episodes (env seeds 0, 1, ...) per training target."""
-    out = []
-    for tau in agent.training_targets[:, 0]:
-        sums = []
-        for seed in range(rollouts):
-            obs, _ = env.reset(seed=seed, options={"target": float(tau)})
-            total = 0.0
-            for _ in range(agent.config.horizon):
-                action = agent.act(obs["observation"], np.array([tau])).astype(np.float32)
-                obs, _, _, _, info = env.step(action)
-                total += info["cost"]
-            sums.append(total)
-        out.append(np.mean(sums))
-    return np.array(out)
+def real_cost_sums(agent: SPMTPILCO, rollouts: int) -> np.ndarray:
+    """Mean real cost sum per training target, `(n,)`, over ``rollouts`` rollouts in one vector env."""
+    costs = rollout_costs(agent_policy(agent), agent.training_targets[:, 0], rollouts, agent.config.horizon, seed=0)
+    return costs.sum(-1).mean(-1)
 
 
-def show(tag: str, agent: SPMTPILCO, env, rollouts: int) -> None:
+def show(tag: str, agent: SPMTPILCO, rollouts: int) -> None:
     pred = agent.predict_trajectory(agent.training_targets)["cost_mean"].sum(-1)
     line = f"{tag}: predicted {np.round(pred, 2)} mean {pred.mean():.2f}"
     if rollouts:
-        line += f" real {np.round(real_cost_sums(agent, env, rollouts), 2)}"
+        line += f" real {np.round(real_cost_sums(agent, rollouts), 2)}"
     print(line, flush=True)
 
 
@@ -76,7 +66,7 @@ def main() -> None:
         t0 = time.perf_counter()
         fit = agent.model.fit(*agent._dataset())
         print(f"refit on {fit.num_data} transitions in {time.perf_counter() - t0:.0f} s", flush=True)
-        show("checkpoint policy", agent, env, args.rollouts)
+        show("checkpoint policy", agent, args.rollouts)
         for seed in args.seeds:
             agent.config.seed = seed
             agent.generator = torch.Generator().manual_seed(seed)
@@ -85,9 +75,9 @@ def main() -> None:
             res = agent.optimize_policy(args.iters)
             print(f"fresh seed {seed}: objective {res['objective']:.3f} after {res['iterations']} iterations, "
                   f"{time.perf_counter() - t0:.0f} s", flush=True)
-            show(f"fresh seed {seed}", agent, env, args.rollouts)
+            show(f"fresh seed {seed}", agent, args.rollouts)
     else:
-        show("checkpoint policy", agent, env, 0)
+        show("checkpoint policy", agent, 0)
         params = [p for p in agent.policy.parameters() if p.requires_grad]
         best = [p.detach().clone() for p in params]
         gen = torch.Generator().manual_seed(7)
@@ -96,7 +86,7 @@ def main() -> None:
             t0 = time.perf_counter()
             res = agent.optimize_policy(args.iters)
             print(f"noise {scale}: objective {res['objective']:.3f}, {time.perf_counter() - t0:.0f} s", flush=True)
-            show(f"noise {scale}", agent, env, 0)
+            show(f"noise {scale}", agent, 0)
 
 
 if __name__ == "__main__":
