@@ -7,20 +7,29 @@ two restarts the protocol does not use, each followed by one L-BFGS search of ``
     fresh: a fresh random policy (``SPMTPILCO._new_policy`` with another seed), after refitting the GP
            on all rollouts of the checkpoint;
     noise: the checkpoint's policy plus NOISE * N(0, 1) on every parameter, with the checkpoint's GP.
+    replay: continue the checkpoint by the protocol until ``--until`` trials, refit the GP as the next
+           trial would, then run that trial's search several ways, each from the same policy: the
+           protocol's own search (first search plus its restarts, from the same RNG state), one plain
+           search from the policy plus NOISE * N(0, 1) for each seed and noise level, and one from a
+           fresh random policy for each seed. Prints, per search, the predicted cost sum and the
+           predicted final mean angle over pi at each training target (its sign is the swing direction).
 
 Usage (from the repository root)::
 
     .venv/bin/python docs/probes/probe_restarts.py fresh CHECKPOINT --seeds 101 102
     .venv/bin/python docs/probes/probe_restarts.py noise CHECKPOINT --noise 0.5 1.0
+    .venv/bin/python docs/probes/probe_restarts.py replay CHECKPOINT --until 4 --noise 0.1 --seeds 1 2 3
 
 The README's figures came from these two procedures, run as ad-hoc scripts whose output is kept beside
 this file (``probe_fresh_restarts.out``: seed 2 after trial 10; ``probe_restart_noise.out``: its final
-checkpoint, stopped after the first noise level).
+checkpoint, stopped after the first noise level; ``probe_replay_trial4.out``: replay mode from the
+checkpoint after trial 2, committed in 9326475).
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import time
 import warnings
 
@@ -41,8 +50,10 @@ def real_cost_sums(agent: SPMTPILCO, rollouts: int) -> np.ndarray:
 
 
 def show(tag: str, agent: SPMTPILCO, rollouts: int) -> None:
-    pred = agent.predict_trajectory(agent.training_targets)["cost_mean"].sum(-1)
-    line = f"{tag}: predicted {np.round(pred, 2)} mean {pred.mean():.2f}"
+    traj = agent.predict_trajectory(agent.training_targets)
+    pred = traj["cost_mean"].sum(-1)
+    theta = traj["state_mean"][:, -1, list(agent.spec.state_names).index("theta")] / np.pi
+    line = f"{tag}: predicted {np.round(pred, 2)} mean {pred.mean():.2f}, final theta/pi {np.round(theta, 2)}"
     if rollouts:
         line += f" real {np.round(real_cost_sums(agent, rollouts), 2)}"
     print(line, flush=True)
@@ -50,12 +61,14 @@ def show(tag: str, agent: SPMTPILCO, rollouts: int) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("mode", choices=["fresh", "noise"])
+    ap.add_argument("mode", choices=["fresh", "noise", "replay"])
     ap.add_argument("checkpoint")
     ap.add_argument("--seeds", type=int, nargs="+", default=[101, 102], help="fresh: policy seeds")
     ap.add_argument("--noise", type=float, nargs="+", default=[0.5, 1.0], help="noise: perturbation scales")
+    ap.add_argument("--fresh-seeds", type=int, nargs="*", default=[], help="replay: fresh policies' seeds")
     ap.add_argument("--iters", type=int, default=150, help="L-BFGS iterations per search")
     ap.add_argument("--rollouts", type=int, default=5, help="real rollouts per target (fresh mode)")
+    ap.add_argument("--until", type=int, default=4, help="replay: trials to reach by the protocol first")
     args = ap.parse_args()
     warnings.filterwarnings("ignore")
     torch.set_num_threads(1)
@@ -76,6 +89,43 @@ def main() -> None:
             print(f"fresh seed {seed}: objective {res['objective']:.3f} after {res['iterations']} iterations, "
                   f"{time.perf_counter() - t0:.0f} s", flush=True)
             show(f"fresh seed {seed}", agent, args.rollouts)
+    elif args.mode == "replay":
+        logging.basicConfig(level=logging.INFO, format="%(message)s")
+        t0 = time.perf_counter()
+        agent.learn(args.until)
+        print(f"protocol to {len(agent.rollouts)} trials in {time.perf_counter() - t0:.0f} s; cost sums "
+              f"{[round(h['cost_sum'], 3) for h in agent.history]}", flush=True)
+        fit = agent.model.fit(*agent._dataset())
+        print(f"refit on {fit.num_data} transitions", flush=True)
+        show("policy before the search", agent, 0)
+        params = [p for p in agent.policy.parameters() if p.requires_grad]
+        start = [p.detach().clone() for p in params]
+        rng_state = agent.generator.get_state()
+        t0 = time.perf_counter()
+        res = agent.search_policy()
+        searches = np.round(res.get("restart_objectives", []), 2)
+        print(f"protocol search: objective {res['objective']:.3f} (searches {searches}), "
+              f"{time.perf_counter() - t0:.0f} s", flush=True)
+        show("protocol search", agent, 0)
+        for scale in args.noise:
+            for seed in args.seeds:
+                gen = torch.Generator().manual_seed(seed)
+                _assign(params, [v + scale * torch.randn(v.shape, generator=gen, dtype=v.dtype) for v in start])
+                t0 = time.perf_counter()
+                res = agent.optimize_policy(args.iters)
+                print(f"noise {scale} seed {seed}: objective {res['objective']:.3f}, {time.perf_counter() - t0:.0f} s",
+                      flush=True)
+                show(f"noise {scale} seed {seed}", agent, 0)
+        for seed in args.fresh_seeds:
+            agent.generator = torch.Generator().manual_seed(seed)
+            cfg_seed, agent.config.seed = agent.config.seed, seed
+            agent.policy = agent._new_policy()
+            agent.config.seed = cfg_seed
+            t0 = time.perf_counter()
+            res = agent.optimize_policy(args.iters)
+            print(f"fresh seed {seed}: objective {res['objective']:.3f}, {time.perf_counter() - t0:.0f} s", flush=True)
+            show(f"fresh seed {seed}", agent, 0)
+        agent.generator.set_state(rng_state)
     else:
         show("checkpoint policy", agent, 0)
         params = [p for p in agent.policy.parameters() if p.requires_grad]
