@@ -49,6 +49,19 @@ def real_cost_sums(agent: SPMTPILCO, rollouts: int) -> np.ndarray:
     return costs.sum(-1).mean(-1)
 
 
+def fresh_policy(agent: SPMTPILCO, seed: int) -> None:
+    """Replace the agent's policy by a fresh random one (``SPMTPILCO._new_policy``) drawn with ``seed``."""
+    agent.generator = torch.Generator().manual_seed(seed)
+    saved, agent.config.seed = agent.config.seed, seed
+    agent.policy = agent._new_policy()
+    agent.config.seed = saved
+
+
+def perturb(params: list[torch.Tensor], start: list[torch.Tensor], scale: float, gen: torch.Generator) -> None:
+    """Set ``params`` to ``start`` plus ``scale * N(0, 1)`` drawn from ``gen``."""
+    _assign(params, [v + scale * torch.randn(v.shape, generator=gen, dtype=v.dtype) for v in start])
+
+
 def show(tag: str, agent: SPMTPILCO, rollouts: int) -> None:
     traj = agent.predict_trajectory(agent.training_targets)
     pred = traj["cost_mean"].sum(-1)
@@ -81,9 +94,7 @@ def main() -> None:
         print(f"refit on {fit.num_data} transitions in {time.perf_counter() - t0:.0f} s", flush=True)
         show("checkpoint policy", agent, args.rollouts)
         for seed in args.seeds:
-            agent.config.seed = seed
-            agent.generator = torch.Generator().manual_seed(seed)
-            agent.policy = agent._new_policy()
+            fresh_policy(agent, seed)
             t0 = time.perf_counter()
             res = agent.optimize_policy(args.iters)
             print(f"fresh seed {seed}: objective {res['objective']:.3f} after {res['iterations']} iterations, "
@@ -100,7 +111,6 @@ def main() -> None:
         show("policy before the search", agent, 0)
         params = [p for p in agent.policy.parameters() if p.requires_grad]
         start = [p.detach().clone() for p in params]
-        rng_state = agent.generator.get_state()
         t0 = time.perf_counter()
         res = agent.search_policy()
         searches = np.round(res.get("restart_objectives", []), 2)
@@ -109,30 +119,25 @@ def main() -> None:
         show("protocol search", agent, 0)
         for scale in args.noise:
             for seed in args.seeds:
-                gen = torch.Generator().manual_seed(seed)
-                _assign(params, [v + scale * torch.randn(v.shape, generator=gen, dtype=v.dtype) for v in start])
+                perturb(params, start, scale, torch.Generator().manual_seed(seed))
                 t0 = time.perf_counter()
                 res = agent.optimize_policy(args.iters)
                 print(f"noise {scale} seed {seed}: objective {res['objective']:.3f}, {time.perf_counter() - t0:.0f} s",
                       flush=True)
                 show(f"noise {scale} seed {seed}", agent, 0)
         for seed in args.fresh_seeds:
-            agent.generator = torch.Generator().manual_seed(seed)
-            cfg_seed, agent.config.seed = agent.config.seed, seed
-            agent.policy = agent._new_policy()
-            agent.config.seed = cfg_seed
+            fresh_policy(agent, seed)
             t0 = time.perf_counter()
             res = agent.optimize_policy(args.iters)
             print(f"fresh seed {seed}: objective {res['objective']:.3f}, {time.perf_counter() - t0:.0f} s", flush=True)
             show(f"fresh seed {seed}", agent, 0)
-        agent.generator.set_state(rng_state)
     else:
         show("checkpoint policy", agent, 0)
         params = [p for p in agent.policy.parameters() if p.requires_grad]
         best = [p.detach().clone() for p in params]
         gen = torch.Generator().manual_seed(7)
         for scale in args.noise:
-            _assign(params, [v + scale * torch.randn(v.shape, generator=gen, dtype=v.dtype) for v in best])
+            perturb(params, best, scale, gen)
             t0 = time.perf_counter()
             res = agent.optimize_policy(args.iters)
             print(f"noise {scale}: objective {res['objective']:.3f}, {time.perf_counter() - t0:.0f} s", flush=True)
