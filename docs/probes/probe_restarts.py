@@ -20,10 +20,10 @@ Usage (from the repository root)::
     .venv/bin/python docs/probes/probe_restarts.py noise CHECKPOINT --noise 0.5 1.0
     .venv/bin/python docs/probes/probe_restarts.py replay CHECKPOINT --until 4 --noise 0.1 --seeds 1 2 3
 
-The README's figures came from these two procedures, run as ad-hoc scripts whose output is kept beside
-this file (``probe_fresh_restarts.out``: seed 2 after trial 10; ``probe_restart_noise.out``: its final
-checkpoint, stopped after the first noise level; ``probe_replay_trial4.out``: replay mode from the
-checkpoint after trial 2, committed in 9326475).
+The README's figures came from these procedures (the first two run as ad-hoc scripts at the time);
+their output is kept beside this file: ``probe_fresh_restarts.out`` (seed 2 after trial 10),
+``probe_restart_noise.out`` (its final checkpoint, stopped after the first noise level) and
+``probe_replay_trial4.out`` (replay mode from the checkpoint after trial 2, committed in 9326475).
 """
 
 from __future__ import annotations
@@ -57,6 +57,17 @@ def fresh_policy(agent: SPMTPILCO, seed: int) -> None:
     agent.config.seed = saved
 
 
+def search_fresh(agent: SPMTPILCO, seeds: list[int], iters: int, rollouts: int) -> None:
+    """One L-BFGS search of ``iters`` iterations from a fresh random policy per seed; print each result."""
+    for seed in seeds:
+        fresh_policy(agent, seed)
+        t0 = time.perf_counter()
+        res = agent.optimize_policy(iters)
+        print(f"fresh seed {seed}: objective {res['objective']:.3f} after {res['iterations']} iterations, "
+              f"{time.perf_counter() - t0:.0f} s", flush=True)
+        show(f"fresh seed {seed}", agent, rollouts)
+
+
 def perturb(params: list[torch.Tensor], start: list[torch.Tensor], scale: float, gen: torch.Generator) -> None:
     """Set ``params`` to ``start`` plus ``scale * N(0, 1)`` drawn from ``gen``."""
     _assign(params, [v + scale * torch.randn(v.shape, generator=gen, dtype=v.dtype) for v in start])
@@ -76,8 +87,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("mode", choices=["fresh", "noise", "replay"])
     ap.add_argument("checkpoint")
-    ap.add_argument("--seeds", type=int, nargs="+", default=[101, 102], help="fresh: policy seeds")
-    ap.add_argument("--noise", type=float, nargs="+", default=[0.5, 1.0], help="noise: perturbation scales")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[101, 102],
+                    help="fresh: policy seeds; replay: perturbation seeds")
+    ap.add_argument("--noise", type=float, nargs="+", default=[0.5, 1.0], help="noise, replay: perturbation scales")
     ap.add_argument("--fresh-seeds", type=int, nargs="*", default=[], help="replay: fresh policies' seeds")
     ap.add_argument("--iters", type=int, default=150, help="L-BFGS iterations per search")
     ap.add_argument("--rollouts", type=int, default=5, help="real rollouts per target (fresh mode)")
@@ -93,13 +105,7 @@ def main() -> None:
         fit = agent.model.fit(*agent._dataset())
         print(f"refit on {fit.num_data} transitions in {time.perf_counter() - t0:.0f} s", flush=True)
         show("checkpoint policy", agent, args.rollouts)
-        for seed in args.seeds:
-            fresh_policy(agent, seed)
-            t0 = time.perf_counter()
-            res = agent.optimize_policy(args.iters)
-            print(f"fresh seed {seed}: objective {res['objective']:.3f} after {res['iterations']} iterations, "
-                  f"{time.perf_counter() - t0:.0f} s", flush=True)
-            show(f"fresh seed {seed}", agent, args.rollouts)
+        search_fresh(agent, args.seeds, args.iters, args.rollouts)
     elif args.mode == "replay":
         logging.basicConfig(level=logging.INFO, format="%(message)s")
         t0 = time.perf_counter()
@@ -125,12 +131,7 @@ def main() -> None:
                 print(f"noise {scale} seed {seed}: objective {res['objective']:.3f}, {time.perf_counter() - t0:.0f} s",
                       flush=True)
                 show(f"noise {scale} seed {seed}", agent, 0)
-        for seed in args.fresh_seeds:
-            fresh_policy(agent, seed)
-            t0 = time.perf_counter()
-            res = agent.optimize_policy(args.iters)
-            print(f"fresh seed {seed}: objective {res['objective']:.3f}, {time.perf_counter() - t0:.0f} s", flush=True)
-            show(f"fresh seed {seed}", agent, 0)
+        search_fresh(agent, args.fresh_seeds, args.iters, 0)
     else:
         show("checkpoint policy", agent, 0)
         params = [p for p in agent.policy.parameters() if p.requires_grad]
