@@ -13,12 +13,16 @@ two restarts the protocol does not use, each followed by one L-BFGS search of ``
            search from the policy plus NOISE * N(0, 1) for each seed and noise level, and one from a
            fresh random policy for each seed. Prints, per search, the predicted cost sum and the
            predicted final mean angle over pi at each training target (its sign is the swing direction).
+    branch: continue the checkpoint by the protocol until ``--until`` trials, refit, run one plain search
+           from the policy plus NOISE * N(0, 1) (the first ``--noise`` and ``--seeds`` values), then go on by
+           the protocol from that policy for ``--more`` trials: a beam of two, had it kept this candidate.
 
 Usage (from the repository root)::
 
     .venv/bin/python docs/probes/probe_restarts.py fresh CHECKPOINT --seeds 101 102
     .venv/bin/python docs/probes/probe_restarts.py noise CHECKPOINT --noise 0.5 1.0
     .venv/bin/python docs/probes/probe_restarts.py replay CHECKPOINT --until 4 --noise 0.1 --seeds 1 2 3
+    .venv/bin/python docs/probes/probe_restarts.py branch CHECKPOINT --until 4 --noise 0.1 --seeds 3 --more 4
 
 The README's figures came from these procedures (the first two run as ad-hoc scripts at the time);
 their output is kept beside this file: ``probe_fresh_restarts.out`` (seed 2 after trial 10),
@@ -83,9 +87,29 @@ def show(tag: str, agent: SPMTPILCO, rollouts: int) -> None:
     print(line, flush=True)
 
 
+def branch(agent: SPMTPILCO, params: list[torch.Tensor], start: list[torch.Tensor], args) -> None:
+    """Search from ``start`` + noise once, then continue by the protocol for ``args.more`` trials."""
+    scale, seed = args.noise[0], args.seeds[0]
+    perturb(params, start, scale, torch.Generator().manual_seed(seed))
+    t0 = time.perf_counter()
+    res = agent.optimize_policy(args.iters)
+    print(f"branch, noise {scale} seed {seed}: objective {res['objective']:.3f}, {time.perf_counter() - t0:.0f} s",
+          flush=True)
+    show(f"branch noise {scale} seed {seed}", agent, 0)
+
+    def report(agent: SPMTPILCO, event: str, rec: dict) -> None:
+        if event == "rollout":
+            print(f"trial {rec['trial']}: objective {rec['policy_objective']:.3f} (searches "
+                  f"{np.round(rec.get('policy_restart_objectives', []), 2)}), rollout at target "
+                  f"{rec['target_index']} cost {rec['cost_sum']:.3f}, {rec['policy_search_s']:.0f} s", flush=True)
+            show(f"after trial {rec['trial']}", agent, 0)
+
+    agent.learn(len(agent.rollouts) + args.more, callback=report)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("mode", choices=["fresh", "noise", "replay"])
+    ap.add_argument("mode", choices=["fresh", "noise", "replay", "branch"])
     ap.add_argument("checkpoint")
     ap.add_argument("--seeds", type=int, nargs="+", default=[101, 102],
                     help="fresh: policy seeds; replay: perturbation seeds")
@@ -93,7 +117,8 @@ def main() -> None:
     ap.add_argument("--fresh-seeds", type=int, nargs="*", default=[], help="replay: fresh policies' seeds")
     ap.add_argument("--iters", type=int, default=150, help="L-BFGS iterations per search")
     ap.add_argument("--rollouts", type=int, default=5, help="real rollouts per target (fresh mode)")
-    ap.add_argument("--until", type=int, default=4, help="replay: trials to reach by the protocol first")
+    ap.add_argument("--until", type=int, default=4, help="replay, branch: trials to reach by the protocol first")
+    ap.add_argument("--more", type=int, default=4, help="branch: protocol trials after the branch's search")
     args = ap.parse_args()
     warnings.filterwarnings("ignore")
     torch.set_num_threads(1)
@@ -106,7 +131,7 @@ def main() -> None:
         print(f"refit on {fit.num_data} transitions in {time.perf_counter() - t0:.0f} s", flush=True)
         show("checkpoint policy", agent, args.rollouts)
         search_fresh(agent, args.seeds, args.iters, args.rollouts)
-    elif args.mode == "replay":
+    elif args.mode in ("replay", "branch"):
         logging.basicConfig(level=logging.INFO, format="%(message)s")
         t0 = time.perf_counter()
         agent.learn(args.until)
@@ -117,6 +142,9 @@ def main() -> None:
         show("policy before the search", agent, 0)
         params = [p for p in agent.policy.parameters() if p.requires_grad]
         start = [p.detach().clone() for p in params]
+        if args.mode == "branch":
+            branch(agent, params, start, args)
+            return
         t0 = time.perf_counter()
         res = agent.search_policy()
         searches = np.round(res.get("restart_objectives", []), 2)
