@@ -16,13 +16,17 @@ two restarts the protocol does not use, each followed by one L-BFGS search of ``
     branch: continue the checkpoint by the protocol until ``--until`` trials, refit, run one plain search
            from the policy plus NOISE * N(0, 1) (the first ``--noise`` and ``--seeds`` values), then go on by
            the protocol from that policy for ``--more`` trials: a beam of two, had it kept this candidate.
+    continue: go on by the protocol from a checkpoint (e.g. one a branch wrote with ``--save``) for
+           ``--more`` trials, printing as branch does.
 
 Usage (from the repository root)::
 
     .venv/bin/python docs/probes/probe_restarts.py fresh CHECKPOINT --seeds 101 102
     .venv/bin/python docs/probes/probe_restarts.py noise CHECKPOINT --noise 0.5 1.0
     .venv/bin/python docs/probes/probe_restarts.py replay CHECKPOINT --until 4 --noise 0.1 --seeds 1 2 3
-    .venv/bin/python docs/probes/probe_restarts.py branch CHECKPOINT --until 4 --noise 0.1 --seeds 3 --more 4
+    .venv/bin/python docs/probes/probe_restarts.py branch CHECKPOINT --until 4 --noise 0.1 --seeds 3 --more 4 \
+        --save /tmp/branch.pt
+    .venv/bin/python docs/probes/probe_restarts.py continue /tmp/branch.pt --more 4 --save /tmp/branch.pt
 
 The README's figures came from these procedures (the first two run as ad-hoc scripts at the time);
 their output is kept beside this file: ``probe_fresh_restarts.out`` (seed 2 after trial 10),
@@ -96,6 +100,11 @@ def branch(agent: SPMTPILCO, params: list[torch.Tensor], start: list[torch.Tenso
     print(f"branch, noise {scale} seed {seed}: objective {res['objective']:.3f}, {time.perf_counter() - t0:.0f} s",
           flush=True)
     show(f"branch noise {scale} seed {seed}", agent, 0)
+    go_on(agent, args.more, args.save)
+
+
+def go_on(agent: SPMTPILCO, more: int, save: str | None) -> None:
+    """``more`` trials by the protocol, printing each trial's searches and predictions; save after each."""
 
     def report(agent: SPMTPILCO, event: str, rec: dict) -> None:
         if event == "rollout":
@@ -103,13 +112,15 @@ def branch(agent: SPMTPILCO, params: list[torch.Tensor], start: list[torch.Tenso
                   f"{np.round(rec.get('policy_restart_objectives', []), 2)}), rollout at target "
                   f"{rec['target_index']} cost {rec['cost_sum']:.3f}, {rec['policy_search_s']:.0f} s", flush=True)
             show(f"after trial {rec['trial']}", agent, 0)
+            if save:
+                agent.save(save)
 
-    agent.learn(len(agent.rollouts) + args.more, callback=report)
+    agent.learn(len(agent.rollouts) + more, callback=report)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("mode", choices=["fresh", "noise", "replay", "branch"])
+    ap.add_argument("mode", choices=["fresh", "noise", "replay", "branch", "continue"])
     ap.add_argument("checkpoint")
     ap.add_argument("--seeds", type=int, nargs="+", default=[101, 102],
                     help="fresh: policy seeds; replay: perturbation seeds")
@@ -118,14 +129,19 @@ def main() -> None:
     ap.add_argument("--iters", type=int, default=150, help="L-BFGS iterations per search")
     ap.add_argument("--rollouts", type=int, default=5, help="real rollouts per target (fresh mode)")
     ap.add_argument("--until", type=int, default=4, help="replay, branch: trials to reach by the protocol first")
-    ap.add_argument("--more", type=int, default=4, help="branch: protocol trials after the branch's search")
+    ap.add_argument("--more", type=int, default=4, help="branch, continue: protocol trials to run")
+    ap.add_argument("--save", default=None, help="branch, continue: checkpoint written after every trial")
     args = ap.parse_args()
     warnings.filterwarnings("ignore")
     torch.set_num_threads(1)
     env = gym.make("SPMTCartPole-v0")
     agent = SPMTPILCO.load(args.checkpoint, env=env, progress=False)
     print(f"{len(agent.rollouts)} rollouts, GP on {agent.model.num_data} transitions", flush=True)
-    if args.mode == "fresh":
+    if args.mode == "continue":
+        logging.basicConfig(level=logging.INFO, format="%(message)s")
+        show("checkpoint policy", agent, 0)
+        go_on(agent, args.more, args.save)
+    elif args.mode == "fresh":
         t0 = time.perf_counter()
         fit = agent.model.fit(*agent._dataset())
         print(f"refit on {fit.num_data} transitions in {time.perf_counter() - t0:.0f} s", flush=True)
