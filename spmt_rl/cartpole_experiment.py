@@ -42,6 +42,7 @@ __all__ = [
     "nearest_controller_policy",
     "report_table",
     "rollout_costs",
+    "target_masks",
 ]
 
 log = logging.getLogger(__name__)
@@ -124,6 +125,26 @@ def nearest_controller_policy(agents: Sequence, use_test_target: bool = False) -
 
 
 # ----------------------------------------------------------------------------- rollouts
+def target_masks(
+    targets: Sequence[float] | np.ndarray, training_targets: Sequence[float] | np.ndarray, covered: float = 1.2
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which test targets the report's "covered" and "between training targets" figures average over.
+
+    Args:
+        targets: `(T,)` test targets.
+        training_targets: `(n,)` training targets (cart positions).
+        covered: half-width of the covered interval ``[-covered, covered]``.
+
+    Returns:
+        ``covered`` `(T,)`: ``|tau| <= covered``; ``between`` `(T,)`: strictly inside the span of the
+        training targets and not one of them.
+    """
+    tt = np.asarray(targets, dtype=np.float64).reshape(-1)
+    taus = np.asarray(training_targets, dtype=np.float64).reshape(-1)
+    inside = (tt > taus.min()) & (tt < taus.max())
+    return np.abs(tt) <= covered + 1e-9, inside & ~np.isclose(tt[:, None], taus[None]).any(1)
+
+
 def rollout_costs(
     policy_fn: PolicyFn,
     targets: Sequence[float] | np.ndarray,

@@ -210,6 +210,7 @@ def _generalisation(run_dir: Path, agents: list, policy, preset: dict, rollouts:
         figure4,
         filmstrip,
         rollout_costs,
+        target_masks,
     )
 
     agent = agents[0]
@@ -219,8 +220,7 @@ def _generalisation(run_dir: Path, agents: list, policy, preset: dict, rollouts:
     gen = evaluate_generalisation(policy, TEST_TARGETS, rollouts, H, seed, env_kwargs=kw)
     tt = np.asarray(gen["targets"])
     cost = np.asarray(gen["mean_cost_per_step"])
-    covered = np.abs(tt) <= 1.2 + 1e-9
-    between = (tt > taus.min()) & (tt < taus.max()) & ~np.isclose(tt[:, None], taus[None]).any(1)
+    covered, between = target_masks(tt, taus)
     near = agents[int(np.argmin(np.abs(taus + 0.5)))] if len(agents) > 1 else agent  # Exp. 3: the -0.5 controller
     pred = near.predict_trajectory(-0.5)
     incurred = rollout_costs(policy, [-0.5], rollouts, H, seed + 10**6, kw)[0]  # (R, H)

@@ -21,6 +21,7 @@ from spmt_rl.cartpole_experiment import (
     report_table,
     rollout_costs,
     swing_up_times,
+    target_masks,
 )
 from spmt_rl.envs.cartpole import SPMTCartPoleEnv
 
@@ -57,6 +58,15 @@ def test_test_targets_and_paper_numbers():
     np.testing.assert_allclose(np.diff(TEST_TARGETS), 0.1, atol=1e-12)
     assert {-1.0, -0.5, 0.0, 0.5, 1.0} <= set(TEST_TARGETS.tolist())  # the training targets are tested
     assert PAPER == {"exp1": (0.2399, 0.2380), "exp2": (0.2337, 0.2305), "exp3": (0.1598, 0.1419)}
+
+
+def test_target_masks_cover_1p2_and_the_gaps_between_training_targets():
+    covered, between = target_masks(TEST_TARGETS, [-1.0, -0.5, 0.0, 0.5, 1.0])
+    assert covered.sum() == 25 and TEST_TARGETS[covered].min() == -1.2 and TEST_TARGETS[covered].max() == 1.2
+    gaps = [-0.9, -0.8, -0.7, -0.6, -0.4, -0.3, -0.2, -0.1, 0.1, 0.2, 0.3, 0.4, 0.6, 0.7, 0.8, 0.9]
+    np.testing.assert_allclose(TEST_TARGETS[between], gaps, atol=1e-12)
+    _, single = target_masks(TEST_TARGETS, [0.0])  # one training target: nothing lies between
+    assert not single.any()
 
 
 # ----------------------------------------------------------------------------- rollouts

@@ -18,6 +18,9 @@ two restarts the protocol does not use, each followed by one L-BFGS search of ``
            the protocol from that policy for ``--more`` trials: a beam of two, had it kept this candidate.
     continue: go on by the protocol from a checkpoint (e.g. one a branch wrote with ``--save``) for
            ``--more`` trials, printing as branch does.
+    generalise: the paper's evaluation of a checkpoint's policy (100 rollouts at each of the 31 test
+           targets, as ``spmt-rl evaluate --generalisation``); prints the covered and between-target means
+           and the cost per step and last-2-s cost at every covered target.
 
 Usage (from the repository root)::
 
@@ -27,6 +30,7 @@ Usage (from the repository root)::
     .venv/bin/python docs/probes/probe_restarts.py branch CHECKPOINT --until 4 --noise 0.1 --seeds 3 --more 4 \
         --save /tmp/branch.pt
     .venv/bin/python docs/probes/probe_restarts.py continue /tmp/branch.pt --more 4 --save /tmp/branch.pt
+    .venv/bin/python docs/probes/probe_restarts.py generalise /tmp/branch.pt
 
 The README's figures came from these procedures (the first two run as ad-hoc scripts at the time);
 their output is kept beside this file: ``probe_fresh_restarts.out`` (seed 2 after trial 10),
@@ -48,7 +52,7 @@ import torch
 import spmt_rl  # noqa: F401  (registers SPMTCartPole-v0)
 from spmt_rl.agents import SPMTPILCO
 from spmt_rl.agents.spmt_pilco import _assign
-from spmt_rl.cartpole_experiment import agent_policy, rollout_costs
+from spmt_rl.cartpole_experiment import agent_policy, evaluate_generalisation, rollout_costs, target_masks
 
 
 def real_cost_sums(agent: SPMTPILCO, rollouts: int) -> np.ndarray:
@@ -118,9 +122,21 @@ def go_on(agent: SPMTPILCO, more: int, save: str | None) -> None:
     agent.learn(len(agent.rollouts) + more, callback=report)
 
 
+def generalise(agent: SPMTPILCO) -> None:
+    """Print the paper's evaluation of the agent's policy over the covered test targets."""
+    g = evaluate_generalisation(agent_policy(agent), rollouts=100)
+    t, m = np.array(g["targets"]), np.array(g["mean_cost_per_step"])
+    last = np.array(g["mean_cost_last_2s"])
+    c, between = target_masks(t, agent.training_targets[:, 0])
+    print(f"cost per step over [-1.2, 1.2]: mean {m[c].mean():.4f}, max {m[c].max():.4f}; "
+          f"between training targets {m[between].mean():.4f}", flush=True)
+    print("per target:", " ".join(f"{x:+.1f}:{y:.2f}" for x, y in zip(t[c], m[c], strict=True)), flush=True)
+    print("last 2 s:  ", " ".join(f"{x:+.1f}:{y:.2f}" for x, y in zip(t[c], last[c], strict=True)), flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("mode", choices=["fresh", "noise", "replay", "branch", "continue"])
+    ap.add_argument("mode", choices=["fresh", "noise", "replay", "branch", "continue", "generalise"])
     ap.add_argument("checkpoint")
     ap.add_argument("--seeds", type=int, nargs="+", default=[101, 102],
                     help="fresh: policy seeds; replay: perturbation seeds")
@@ -137,7 +153,9 @@ def main() -> None:
     env = gym.make("SPMTCartPole-v0")
     agent = SPMTPILCO.load(args.checkpoint, env=env, progress=False)
     print(f"{len(agent.rollouts)} rollouts, GP on {agent.model.num_data} transitions", flush=True)
-    if args.mode == "continue":
+    if args.mode == "generalise":
+        generalise(agent)
+    elif args.mode == "continue":
         logging.basicConfig(level=logging.INFO, format="%(message)s")
         show("checkpoint policy", agent, 0)
         go_on(agent, args.more, args.save)
