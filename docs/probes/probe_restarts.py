@@ -97,15 +97,20 @@ def show(tag: str, agent: SPMTPILCO, rollouts: int) -> None:
     print(line, flush=True)
 
 
+def search_perturbed(agent: SPMTPILCO, params: list[torch.Tensor], start: list[torch.Tensor], scale: float,
+                     seed: int, iters: int, tag: str) -> None:
+    """One L-BFGS search of ``iters`` iterations from ``start`` + ``scale * N(0, 1)`` (drawn with ``seed``)."""
+    perturb(params, start, scale, torch.Generator().manual_seed(seed))
+    t0 = time.perf_counter()
+    res = agent.optimize_policy(iters)
+    print(f"{tag}: objective {res['objective']:.3f}, {time.perf_counter() - t0:.0f} s", flush=True)
+    show(tag, agent, 0)
+
+
 def branch(agent: SPMTPILCO, params: list[torch.Tensor], start: list[torch.Tensor], args) -> None:
     """Search from ``start`` + noise once, then continue by the protocol for ``args.more`` trials."""
     scale, seed = args.noise[0], args.seeds[0]
-    perturb(params, start, scale, torch.Generator().manual_seed(seed))
-    t0 = time.perf_counter()
-    res = agent.optimize_policy(args.iters)
-    print(f"branch, noise {scale} seed {seed}: objective {res['objective']:.3f}, {time.perf_counter() - t0:.0f} s",
-          flush=True)
-    show(f"branch noise {scale} seed {seed}", agent, 0)
+    search_perturbed(agent, params, start, scale, seed, args.iters, f"branch noise {scale} seed {seed}")
     go_on(agent, args.more, args.save)
 
 
@@ -189,12 +194,7 @@ def main() -> None:
         show("protocol search", agent, 0)
         for scale in args.noise:
             for seed in args.seeds:
-                perturb(params, start, scale, torch.Generator().manual_seed(seed))
-                t0 = time.perf_counter()
-                res = agent.optimize_policy(args.iters)
-                print(f"noise {scale} seed {seed}: objective {res['objective']:.3f}, {time.perf_counter() - t0:.0f} s",
-                      flush=True)
-                show(f"noise {scale} seed {seed}", agent, 0)
+                search_perturbed(agent, params, start, scale, seed, args.iters, f"noise {scale} seed {seed}")
         search_fresh(agent, args.fresh_seeds, args.iters, 0)
     else:
         show("checkpoint policy", agent, 0)
