@@ -36,7 +36,7 @@ The README's figures came from these procedures (the first two run as ad-hoc scr
 their output is kept beside this file: ``probe_fresh_restarts.out`` (seed 2 after trial 10),
 ``probe_restart_noise.out`` (its final checkpoint, stopped after the first noise level) and
 ``probe_replay_trial4.out`` (replay mode from the checkpoint after trial 2, committed in 9326475) and
-``probe_branch_trial4.out`` (branch mode from the same checkpoint; the checkpoint it saved after trial 9
+``probe_branch_trial4.out`` (branch mode from the same checkpoint; the checkpoint it saved after trial 10
 is ``branch_exp1_seed2.pt``, which ``continue`` resumes).
 """
 
