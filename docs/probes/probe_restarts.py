@@ -98,9 +98,9 @@ def show(tag: str, agent: SPMTPILCO, rollouts: int) -> None:
 
 
 def search_perturbed(agent: SPMTPILCO, params: list[torch.Tensor], start: list[torch.Tensor], scale: float,
-                     seed: int, iters: int, tag: str) -> None:
-    """One L-BFGS search of ``iters`` iterations from ``start`` + ``scale * N(0, 1)`` (drawn with ``seed``)."""
-    perturb(params, start, scale, torch.Generator().manual_seed(seed))
+                     gen: torch.Generator, iters: int, tag: str) -> None:
+    """One L-BFGS search of ``iters`` iterations from ``start`` + ``scale * N(0, 1)`` (drawn from ``gen``)."""
+    perturb(params, start, scale, gen)
     t0 = time.perf_counter()
     res = agent.optimize_policy(iters)
     print(f"{tag}: objective {res['objective']:.3f}, {time.perf_counter() - t0:.0f} s", flush=True)
@@ -110,7 +110,8 @@ def search_perturbed(agent: SPMTPILCO, params: list[torch.Tensor], start: list[t
 def branch(agent: SPMTPILCO, params: list[torch.Tensor], start: list[torch.Tensor], args) -> None:
     """Search from ``start`` + noise once, then continue by the protocol for ``args.more`` trials."""
     scale, seed = args.noise[0], args.seeds[0]
-    search_perturbed(agent, params, start, scale, seed, args.iters, f"branch noise {scale} seed {seed}")
+    search_perturbed(agent, params, start, scale, torch.Generator().manual_seed(seed), args.iters,
+                     f"branch noise {scale} seed {seed}")
     go_on(agent, args.more, args.save)
 
 
@@ -146,8 +147,9 @@ def main() -> None:
     ap.add_argument("mode", choices=["fresh", "noise", "replay", "branch", "continue", "generalise"])
     ap.add_argument("checkpoint")
     ap.add_argument("--seeds", type=int, nargs="+", default=[101, 102],
-                    help="fresh: policy seeds; replay: perturbation seeds")
-    ap.add_argument("--noise", type=float, nargs="+", default=[0.5, 1.0], help="noise, replay: perturbation scales")
+                    help="fresh: policy seeds; replay: perturbation seeds; branch: its perturbation seed (the first)")
+    ap.add_argument("--noise", type=float, nargs="+", default=[0.5, 1.0],
+                    help="noise, replay: perturbation scales; branch: its scale (the first)")
     ap.add_argument("--fresh-seeds", type=int, nargs="*", default=[], help="replay: fresh policies' seeds")
     ap.add_argument("--iters", type=int, default=150, help="L-BFGS iterations per search")
     ap.add_argument("--rollouts", type=int, default=5, help="real rollouts per target (fresh mode)")
@@ -194,7 +196,8 @@ def main() -> None:
         show("protocol search", agent, 0)
         for scale in args.noise:
             for seed in args.seeds:
-                search_perturbed(agent, params, start, scale, seed, args.iters, f"noise {scale} seed {seed}")
+                search_perturbed(agent, params, start, scale, torch.Generator().manual_seed(seed), args.iters,
+                                 f"noise {scale} seed {seed}")
         search_fresh(agent, args.fresh_seeds, args.iters, 0)
     else:
         show("checkpoint policy", agent, 0)
@@ -202,11 +205,7 @@ def main() -> None:
         best = [p.detach().clone() for p in params]
         gen = torch.Generator().manual_seed(7)
         for scale in args.noise:
-            perturb(params, best, scale, gen)
-            t0 = time.perf_counter()
-            res = agent.optimize_policy(args.iters)
-            print(f"noise {scale}: objective {res['objective']:.3f}, {time.perf_counter() - t0:.0f} s", flush=True)
-            show(f"noise {scale}", agent, 0)
+            search_perturbed(agent, params, best, scale, gen, args.iters, f"noise {scale}")
 
 
 if __name__ == "__main__":
