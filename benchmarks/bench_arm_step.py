@@ -42,10 +42,10 @@ def bench(renderer: str, steps: int) -> dict[str, float] | None:
         return None
     timer = _Timer()
     # time the pieces inside the real step by wrapping what step() calls
-    env._simulate = timer.wrap("physics", env._simulate)
-    env.camera.capture = timer.wrap("render", env.camera.capture)
-    env.depth_noise = timer.wrap("depth noise", env.depth_noise)
-    env.tracker.locate = timer.wrap("tracking", env.tracker.locate)
+    env.servos.simulate = timer.wrap("physics", env.servos.simulate)
+    env.vision.camera.capture = timer.wrap("render", env.vision.camera.capture)
+    env.vision.depth_noise = timer.wrap("depth noise", env.vision.depth_noise)
+    env.vision.tracker.locate = timer.wrap("tracking", env.vision.tracker.locate)
     rng = np.random.default_rng(0)
     times: dict[str, list] = defaultdict(list)
     try:

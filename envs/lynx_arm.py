@@ -28,40 +28,23 @@ x_{t+1} - x_t`` would not be a function. With absolute commands the block comes 
 ``[x, tau - x]`` can invert well over the range of targets (a 3-D target above the tower is
 reached by a configuration that varies smoothly with the tower height).
 
-Servo model
------------
-Pulse widths map to joint angles as ``q = centre + (pulse - 1500) * pi / 2000 * gain + offset``
-with per-episode calibration errors (``offset ~ N(0, 1.5 deg)``, ``gain ~ N(1, 0.02)``), gear
-backlash (a dead zone of half-width ``U(0.25, 0.75) deg`` per servo: the output moves only when the
-command leaves it) and a per-command jitter of 0.2 degrees. Each command is executed as a linear
-move over ``move_duration`` (0.35 s of the 0.5 s period) by PyBullet ``POSITION_CONTROL`` with the
-servo's torque and speed limits (``force`` and ``maxVelocity`` from the URDF's ``effort`` and
-``velocity``: 0.6-2.4 N m, 4.5-5.2 rad/s). Joint angles are never observed.
+Servos, grip and camera
+-----------------------
+Each command is executed as a linear move over ``move_duration`` (0.35 s of the 0.5 s period) by servos
+with per-episode calibration errors, gear backlash and jitter (:mod:`spmt_rl.envs.lynx_servos`); joint
+angles are never observed. The held block is attached to the gripper by a compliant, force-limited
+constraint (:mod:`spmt_rl.envs.lynx_grip`); the finger tips end 4.5 mm above the block's bottom face, so
+they clear the tower when the block is set down. The state is estimated from a noisy Kinect-like depth
+frame by a colour/depth block tracker, good to about 1 mm (:mod:`spmt_rl.envs.lynx_vision`). When the
+block is not seen (occluded, out of view) the last estimate is kept and ``info["tracked"]`` is False; at a
+reset it starts from ``start_position``. The world itself is :mod:`spmt_rl.envs.lynx_scene`.
 
-Grip
-----
-The held block is attached to the gripper by a fixed constraint between the block's centre and the
-``grip_site`` link, with the fingers closed 0.5 mm clear of its faces (a foam block squeezed by the
-gripper does not slip; a friction grip of a 4 g body is not stable in PyBullet). The constraint's
-force is limited to 1 N (25 times the block's weight), so the grip is compliant like foam: pressed
-against the tower or the table, the block yields (and springs back) rather than transmitting the
-servos' force. The finger tips end 4.5 mm above the block's bottom face, so they clear the tower
-when the block is set down. At the release the constraint is removed and the fingers open;
-``settle_time`` (1 s) of physics follows, outside the 2 Hz clock, and the resting position is
-reported in ``info``. The cost ignores the tower: a block swept sideways into it, or set down too
-low, knocks tower blocks off (``info["tower_intact"]`` becomes False), as it would on the real arm.
-
-Camera noise and tracking
--------------------------
-Depth is disparity-quantised with noise ``1.4e-3 z^2`` m (step ``2.85e-3 z^2`` m), invalid pixels at
-depth edges and 0.5 % dropout (:class:`~spmt_rl.envs.lynx_camera.KinectDepthNoise`). The tracker
-(:mod:`spmt_rl.envs.lynx_tracker`) segments the held block's colour in HSV, cleans the mask,
-back-projects its pixels' depths, takes their median and pushes it along the viewing ray by
-``0.42 b`` (the camera sees the surface, not the centre), then refines that by fitting a cube of
-edge ``b`` to the surface points (each visible face lies ``b / 2`` from the centre). Its error is
-about 1 mm here (the real Kinect has correlated depth errors and RGB-depth misregistration that are
-not modelled). When the block is not seen (occluded, out of view) the last estimate is kept and
-``info["tracked"]`` is False; at a reset it starts from ``start_position``.
+Release
+-------
+At ``release_time`` the grip constraint is removed and the fingers open; ``settle_time`` (1 s) of
+physics follows, outside the 2 Hz clock, and the resting position is reported in ``info``. The cost
+ignores the tower: a block swept sideways into it, or set down too low, knocks tower blocks off
+(``info["tower_intact"]`` becomes False), as it would on the real arm.
 
 Cost
 ----
@@ -79,10 +62,6 @@ through the tower; the start spread is the paper's (95 % within a sphere of radi
 
 from __future__ import annotations
 
-import contextlib
-import ctypes
-import os
-import sys
 from typing import Any
 
 import gymnasium as gym
@@ -90,24 +69,16 @@ import numpy as np
 from gymnasium import spaces
 
 from spmt_rl.envs import lynx_kinematics as kin
-from spmt_rl.envs.lynx_camera import KinectCamera, KinectDepthNoise
-from spmt_rl.envs.lynx_tracker import BlockTracker
+from spmt_rl.envs.lynx_grip import FINGER_CLOSED, Grip
+from spmt_rl.envs.lynx_scene import BLOCK_COLOURS, LynxScene
+from spmt_rl.envs.lynx_servos import ServoModel
+from spmt_rl.envs.lynx_vision import BlockVision
 from spmt_rl.spec import GoalEnvSpec
 
 __all__ = ["BLOCK_COLOURS", "SPMTLynxArmEnv"]
 
 B = kin.BLOCK_SIZE
-#: RGBA colour of blocks 1..6 (index 0 is block 1, at the bottom of the tower)
-BLOCK_COLOURS = (
-    (0.00, 0.75, 0.85, 1.0),  # 1 cyan
-    (0.15, 0.75, 0.15, 1.0),  # 2 green
-    (0.15, 0.30, 0.95, 1.0),  # 3 blue
-    (0.90, 0.10, 0.10, 1.0),  # 4 red
-    (0.95, 0.85, 0.10, 1.0),  # 5 yellow
-    (0.65, 0.15, 0.85, 1.0),  # 6 purple
-)
 CHI2_3DOF_95 = 7.814727903251178  # 95 % quantile of chi^2 with 3 degrees of freedom
-_ASSETS = os.path.join(os.path.dirname(__file__), "assets")
 
 
 class SPMTLynxArmEnv(gym.Env):
@@ -170,25 +141,17 @@ class SPMTLynxArmEnv(gym.Env):
     ``settle_time``, ``move_duration``, ``servo_noise`` (calibration errors, backlash and jitter;
     False gives ideal servos), ``depth_noise`` (False: exact depth), ``cost_width``, ``max_blocks``,
     ``tower_position``, ``start_position``.
+
+    ## Parts
+
+    ``scene`` (:class:`~spmt_rl.envs.lynx_scene.LynxScene`: the PyBullet client and bodies), ``servos``
+    (:class:`~spmt_rl.envs.lynx_servos.ServoModel`), ``grip`` (:class:`~spmt_rl.envs.lynx_grip.Grip`) and
+    ``vision`` (:class:`~spmt_rl.envs.lynx_vision.BlockVision`: ``camera``, ``depth_noise``, ``tracker``).
     """
 
     metadata = {"render_modes": ["human", "rgb_array", "depth_array"], "render_fps": 2}
 
     DT = 0.5  #: control period (s)
-    SIM_DT = 1.0 / 240.0  #: physics time step (s)
-    ACTION_SCALE_US = kin.ACTION_SCALE_US  #: pulse offset (us) of u = +-1
-    SERVO_OFFSET_STD = np.radians(1.5)
-    SERVO_GAIN_STD = 0.02
-    SERVO_BACKLASH = (np.radians(0.25), np.radians(0.75))  #: range of the dead-zone half-width
-    SERVO_JITTER_STD = np.radians(0.2)
-    FINGER_CLOSED = B / 2 + 0.0005  #: inner finger face from the gripper axis when holding (m)
-    FINGER_OPEN = 0.034
-    BLOCK_MASS = 0.004  #: kg (polyurethane foam, ~50 kg/m^3)
-    BLOCK_FRICTION = 1.0
-    GRIP_FORCE = 1.0  #: maxForce of the grip constraint (N): 25 times the block weight
-    POSITION_GAIN, VELOCITY_GAIN = 0.3, 1.0
-    #: the ``rgb_array`` / GUI view: target, distance (m), yaw and pitch (degrees)
-    OVERVIEW_CAMERA = ((0.12, 0.0, 0.14), 0.75, 20.0, -15.0)
 
     def __init__(
         self,
@@ -225,14 +188,12 @@ class SPMTLynxArmEnv(gym.Env):
         self.render_mode = render_mode
         self.release_time = None if release_time is None else float(release_time)
         self.settle_time = float(settle_time)
-        self.move_duration = float(move_duration)
-        self.servo_noise = bool(servo_noise)
         self.cost_width = float(cost_width)
         self.max_blocks = int(max_blocks)
         self.tower_position = np.asarray(tower_position, dtype=np.float64).reshape(2)
         self.start_position = np.asarray(start_position, dtype=np.float64).reshape(3)
         self.start_cov = (B**2 / CHI2_3DOF_95) * np.eye(3)
-        if self._start_configuration(self.start_position) is None:
+        if kin.holding_configuration(self.start_position) is None:
             raise ValueError(f"start_position {self.start_position.tolist()} is out of the arm's reach")
         for z in ((1.5 * B), (self.max_blocks + 0.5) * B):
             if kin.inverse_kinematics(np.r_[self.tower_position, z]) is None:
@@ -263,266 +224,91 @@ class SPMTLynxArmEnv(gym.Env):
             target_high=np.r_[self.tower_position, (self.max_blocks + 0.5) * B],
         )
 
-        self.camera = KinectCamera()
-        self.depth_noise = KinectDepthNoise() if depth_noise else None
-        self.tracker = BlockTracker(self.camera, block_size=B, workspace=(lo, hi))
+        self.vision = BlockVision(workspace=(lo, hi), depth_noise=depth_noise)
+        self.scene = LynxScene(renderer=renderer, gui=render_mode == "human")
+        self.vision.use_renderer(self.scene.renderer)
+        self.servos = ServoModel(self.scene, noise=servo_noise, move_duration=move_duration)
+        self.grip = Grip(self.scene)
 
-        import pybullet as p
+    # ------------------------------------------------------------------ components
+    @property
+    def renderer(self) -> str:
+        """The PyBullet renderer in use: ``"tiny"`` or ``"egl"``."""
+        return self.scene.renderer
 
-        self._p = p
-        self._client = self._connect()
-        self._renderer = p.ER_TINY_RENDERER
-        if renderer in ("egl", "auto") and self._load_egl():
-            self._renderer = p.ER_BULLET_HARDWARE_OPENGL
-        elif renderer == "egl":
-            self.close()
-            raise RuntimeError("renderer='egl': PyBullet's EGL renderer plugin could not be loaded")
-        self.renderer = "egl" if self._renderer == p.ER_BULLET_HARDWARE_OPENGL else "tiny"
-        self.camera.pixel_offset = KinectCamera.PIXEL_OFFSET[self.renderer]
-        self._built = False
-        self._last_rgb: np.ndarray | None = None
-        self._last_depth: np.ndarray | None = None
+    @property
+    def servo_noise(self) -> bool:
+        """Whether the servos have calibration errors, backlash and jitter."""
+        return self.servos.noise
 
-    # ------------------------------------------------------------------ PyBullet plumbing
-    def _connect(self) -> int:
-        p = self._p
-        if self.render_mode == "human":
-            if os.name == "posix" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-                raise RuntimeError(
-                    "render_mode='human' needs a display for the PyBullet GUI (DISPLAY is not set); "
-                    "use render_mode='rgb_array' or 'depth_array' instead"
-                )
-            client = p.connect(p.GUI)
-            if client < 0:
-                raise RuntimeError(
-                    "render_mode='human': could not open the PyBullet GUI (only one per process)"
-                )
-            p.configureDebugVisualizer(p.COV_ENABLE_GUI, 0, physicsClientId=client)
-            target, distance, yaw, pitch = self.OVERVIEW_CAMERA
-            p.resetDebugVisualizerCamera(distance, yaw, pitch, list(target), physicsClientId=client)
-        else:
-            client = p.connect(p.DIRECT)
-        return client
+    @property
+    def move_duration(self) -> float:
+        """Time (s) over which a command's set-points move to their targets."""
+        return self.servos.move_duration
 
-    def _load_egl(self) -> bool:
-        """Load the EGL renderer plugin into this client (before any body); True on success."""
-        import importlib.util
+    @property
+    def camera(self):
+        """The :class:`~spmt_rl.envs.lynx_camera.KinectCamera` (of :attr:`vision`)."""
+        return self.vision.camera
 
-        spec = importlib.util.find_spec("eglRenderer")
-        if spec is None or spec.origin is None or self.render_mode == "human":
-            return False
-        with _quiet_c_output((1, 2)):  # the plugin reports its GL set-up on stdout and stderr
-            plugin = self._p.loadPlugin(spec.origin, "_eglRendererPlugin", physicsClientId=self._client)
-        return plugin >= 0
+    @property
+    def depth_noise(self):
+        """The :class:`~spmt_rl.envs.lynx_camera.KinectDepthNoise` (of :attr:`vision`; ``None``: exact depth)."""
+        return self.vision.depth_noise
 
-    def _quiet_renderer(self):
-        """The EGL plugin prints its GL vendor on stdout when it renders new shapes: keep it quiet."""
-        return _quiet_c_output() if getattr(self, "renderer", None) == "egl" else contextlib.nullcontext()
+    @property
+    def tracker(self):
+        """The :class:`~spmt_rl.envs.lynx_tracker.BlockTracker` (of :attr:`vision`)."""
+        return self.vision.tracker
 
-    def _build_scene(self, n_blocks: int, q_start: np.ndarray) -> None:
-        """(Re)create the whole world: a fresh simulation each episode makes seeded resets exact."""
-        p, c = self._p, self._client
-        p.resetSimulation(physicsClientId=c)
-        p.setGravity(0.0, 0.0, -9.81, physicsClientId=c)
-        p.setPhysicsEngineParameter(
-            fixedTimeStep=self.SIM_DT,
-            numSolverIterations=50,
-            deterministicOverlappingPairs=1,
-            physicsClientId=c,
-        )
-        if self.render_mode == "human":
-            p.configureDebugVisualizer(p.COV_ENABLE_RENDERING, 0, physicsClientId=c)
-        # table: a 1.6 m x 1.6 m grey slab whose top is z = 0
-        half = [0.8, 0.8, 0.01]
-        self._table = p.createMultiBody(
-            baseMass=0.0,
-            baseCollisionShapeIndex=p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c),
-            baseVisualShapeIndex=p.createVisualShape(
-                p.GEOM_BOX, halfExtents=half, rgbaColor=[0.62, 0.62, 0.6, 1.0], physicsClientId=c
-            ),
-            basePosition=[0.2, 0.0, -0.01],
-            physicsClientId=c,
-        )
-        p.changeDynamics(self._table, -1, lateralFriction=0.8, physicsClientId=c)
-        self._arm = p.loadURDF(
-            os.path.join(_ASSETS, "lynx_al5d.urdf"), [0, 0, 0], useFixedBase=True, physicsClientId=c
-        )
-        self._joint = {}  # joint name -> (index, lower limit, upper limit, max force, max velocity)
-        for j in range(p.getNumJoints(self._arm, physicsClientId=c)):
-            info = p.getJointInfo(self._arm, j, physicsClientId=c)
-            self._joint[info[1].decode()] = (j, info[8], info[9], info[10], info[11])
-        self._ctrl_idx = [self._joint[n][0] for n in kin.JOINT_NAMES]
-        self._q_low = np.array([self._joint[n][1] for n in kin.JOINT_NAMES])
-        self._q_high = np.array([self._joint[n][2] for n in kin.JOINT_NAMES])
-        self._grip_link = self._joint["grip_site_joint"][0]  # link index = index of its parent joint
-        for i, q in zip(self._ctrl_idx, q_start, strict=True):
-            p.resetJointState(self._arm, i, float(q), physicsClientId=c)
-        for name in ("finger_left", "finger_right"):
-            p.resetJointState(self._arm, self._joint[name][0], self.FINGER_CLOSED, physicsClientId=c)
-        self._hold(q_start, np.zeros(4))
-        self._set_gripper(self.FINGER_CLOSED)
-        self._motor("wrist_rotate", 0.0)
+    @property
+    def _client(self) -> int | None:
+        """The PyBullet client id; ``None`` once closed."""
+        scene = getattr(self, "scene", None)
+        return None if scene is None else scene.client
 
-        # the tower: blocks 1..k, stacked on the table, faces aligned with the arm's reach direction
-        tower_yaw = float(np.arctan2(self.tower_position[1], self.tower_position[0]))
-        tower_orn = p.getQuaternionFromEuler([0.0, 0.0, tower_yaw])
-        self._tower = [
-            self._make_block(i, [*self.tower_position, (i + 0.5) * B + 1e-4 * (i + 1)], tower_orn)
-            for i in range(n_blocks)
-        ]
-        # the block in the gripper: block k + 1, its centre on the grip site
-        site = p.getLinkState(self._arm, self._grip_link, computeForwardKinematics=True, physicsClientId=c)
-        self._block = self._make_block(n_blocks, site[4], site[5])
-        self._grip = p.createConstraint(
-            self._arm,
-            self._grip_link,
-            self._block,
-            -1,
-            p.JOINT_FIXED,
-            [0, 0, 0],
-            [0, 0, 0],
-            [0, 0, 0],
-            physicsClientId=c,
-        )
-        p.changeConstraint(self._grip, maxForce=self.GRIP_FORCE, physicsClientId=c)
-        if self.render_mode == "human":
-            p.configureDebugVisualizer(p.COV_ENABLE_RENDERING, 1, physicsClientId=c)
-        self._built = True
-
-    def _make_block(self, index: int, position, orientation) -> int:
-        p, c = self._p, self._client
-        half = [B / 2] * 3
-        body = p.createMultiBody(
-            baseMass=self.BLOCK_MASS,
-            baseCollisionShapeIndex=p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c),
-            baseVisualShapeIndex=p.createVisualShape(
-                p.GEOM_BOX, halfExtents=half, rgbaColor=list(BLOCK_COLOURS[index]), physicsClientId=c
-            ),
-            basePosition=list(position),
-            baseOrientation=list(orientation),
-            physicsClientId=c,
-        )
-        p.changeDynamics(
-            body,
-            -1,
-            lateralFriction=self.BLOCK_FRICTION,
-            spinningFriction=1e-3,
-            rollingFriction=1e-4,
-            restitution=0.0,
-            physicsClientId=c,
-        )
-        return body
-
-    def _motor(self, name: str, target: float, velocity: float = 0.0) -> None:
-        j, _, _, force, vmax = self._joint[name]
-        self._p.setJointMotorControl2(
-            self._arm,
-            j,
-            self._p.POSITION_CONTROL,
-            targetPosition=float(target),
-            targetVelocity=float(velocity),
-            force=force,
-            maxVelocity=vmax,
-            positionGain=self.POSITION_GAIN,
-            velocityGain=self.VELOCITY_GAIN,
-            physicsClientId=self._client,
-        )
-
-    def _hold(self, q: np.ndarray, qdot: np.ndarray) -> None:
-        for name, target, vel in zip(kin.JOINT_NAMES, q, qdot, strict=True):
-            self._motor(name, target, vel)
-
-    def _set_gripper(self, opening: float) -> None:
-        for name in ("finger_left", "finger_right"):
-            self._motor(name, opening)
-
-    def _simulate(
-        self, seconds: float, q_from: np.ndarray | None = None, q_to: np.ndarray | None = None
-    ) -> None:
-        """Run the physics; with ``q_from``/``q_to``, move the set-points linearly over ``move_duration``."""
-        n = int(round(seconds / self.SIM_DT))
-        if q_from is None:
-            for _ in range(n):
-                self._p.stepSimulation(physicsClientId=self._client)
-            return
-        n_move = max(1, int(round(self.move_duration / self.SIM_DT)))
-        rate = (q_to - q_from) / (n_move * self.SIM_DT)
-        for k in range(n):
-            if k < n_move:
-                self._hold(q_from + (k + 1) / n_move * (q_to - q_from), rate)
-            elif k == n_move:
-                self._hold(q_to, np.zeros(4))
-            self._p.stepSimulation(physicsClientId=self._client)
-
-    @staticmethod
-    def _start_configuration(position: np.ndarray) -> np.ndarray | None:
-        for tilt in (0.0, -0.2, -0.4, -0.6, 0.2, 0.4):
-            q = kin.inverse_kinematics(position, np.pi + tilt)
-            if q is not None:
-                return q
-        return None
+    def _build_scene(self, q_start: np.ndarray) -> None:
+        """(Re)create the whole world, the arm at ``q_start`` `(4,)` holding block ``n_blocks + 1``."""
+        self.scene.load_arm(q_start, FINGER_CLOSED)
+        self.servos.teleport(q_start)
+        self.grip.close()
+        self.servos.centre_wrist_rotate()
+        self.grip.attach(self.scene.add_blocks(self._n_blocks, self.tower_position))
+        self.scene.finish()
 
     def _teleport_arm(self, q: np.ndarray) -> None:
-        """Put the controlled joints at angles ``q`` (and the held block with them) without dynamics.
+        """Put the controlled joints at angles ``q`` `(4,)` (and the held block with them) without dynamics.
 
         For tests and calibration only: the servos are told to hold ``q``; the servo state is reset.
         """
-        p, c = self._p, self._client
         q = np.asarray(q, dtype=np.float64)
-        for i, qi in zip(self._ctrl_idx, q, strict=True):
-            p.resetJointState(self._arm, i, float(qi), physicsClientId=c)
-        self._gear = q.copy()
-        self._hold(q, np.zeros(4))
-        if not self._released:
-            site = p.getLinkState(
-                self._arm, self._grip_link, computeForwardKinematics=True, physicsClientId=c
-            )
-            p.resetBasePositionAndOrientation(self._block, site[4], site[5], physicsClientId=c)
+        self.scene.set_arm(q)
+        self.servos.teleport(q)
+        self.grip.follow()
 
-    # ------------------------------------------------------------------ servos
-    def _servo_target(self, action: np.ndarray) -> np.ndarray:
-        """Joint set-points the servos settle at for a (clipped) action: calibration, jitter, backlash."""
-        pulse = kin.PULSE_MID_US + self.ACTION_SCALE_US * action
-        q = kin.JOINT_CENTRE + (pulse - kin.PULSE_MID_US) * kin.RAD_PER_US * self._gain + self._offset
-        if self.servo_noise:
-            q = q + self.SERVO_JITTER_STD * self.np_random.standard_normal(4)
-        g, h = self._gear, self._backlash  # backlash: the output follows the input with play +-h
-        g = np.where(q > g + h, q - h, np.where(q < g - h, q + h, g))
-        self._gear = np.clip(g, self._q_low, self._q_high)
-        return self._gear.copy()
+    def _sample_start(self, rng: np.random.Generator) -> np.ndarray:
+        """Start configuration `(4,)`: the block at ``N(start_position, start_cov)``, resampled if out of reach."""
+        L = np.linalg.cholesky(self.start_cov)
+        for _ in range(100):
+            q0 = kin.holding_configuration(self.start_position + L @ rng.standard_normal(3))
+            if q0 is not None:
+                return q0
+        return kin.holding_configuration(self.start_position)
 
     # ------------------------------------------------------------------ observation
-    def _capture(self) -> tuple[np.ndarray, np.ndarray]:
-        with self._quiet_renderer():
-            rgb, depth = self.camera.capture(self._client, self._renderer)
-        if self.depth_noise is not None:
-            depth = self.depth_noise(depth, self.np_random)
-        return rgb, depth
-
     def _track(self) -> None:
         """Observe: render the Kinect frame, track the block; remember the ground truth of that instant."""
         self._truth = self.block_position()
-        self._tower_intact = self._tower_stands()
-        rgb, depth = self._capture()
-        self._last_rgb, self._last_depth = rgb, depth
-        result = self.tracker.locate(rgb, depth, BLOCK_COLOURS[self._n_blocks])
+        self._tower_intact = self.scene.tower_stands()
+        result = self.vision.observe(self.scene, BLOCK_COLOURS[self._n_blocks], self.np_random)
         self._tracked = result.found
         self._tracked_pixels = result.n_depth
         if result.found:
             self._estimate = result.position.copy()
 
-    def _tower_stands(self) -> bool:
-        """Whether every tower block is still within ``b / 4`` of where it was placed."""
-        for i, body in enumerate(self._tower):
-            pos, _ = self._p.getBasePositionAndOrientation(body, physicsClientId=self._client)
-            if np.linalg.norm(np.subtract(pos, [*self.tower_position, (i + 0.5) * B])) > B / 4:
-                return False
-        return True
-
     def block_position(self) -> np.ndarray:
-        """Ground-truth centre of the block that started in the gripper (evaluation only)."""
-        pos, _ = self._p.getBasePositionAndOrientation(self._block, physicsClientId=self._client)
-        return np.array(pos, dtype=np.float64)
+        """Ground-truth centre `(3,)` (m) of the block that started in the gripper (evaluation only)."""
+        return self.scene.block_position()
 
     def _obs(self) -> dict[str, np.ndarray]:
         return {
@@ -544,7 +330,7 @@ class SPMTLynxArmEnv(gym.Env):
             "n_blocks": self._n_blocks,
             "time": self._time,
             "tower_intact": self._tower_intact,
-            "released": self._released,
+            "released": self.grip.released,
             "stacked": self._stacked,
         }
         if self._rest_position is not None:
@@ -586,29 +372,11 @@ class SPMTLynxArmEnv(gym.Env):
                 f"[1, {self.max_blocks}], got {k!r}"
             )
         self._n_blocks = int(k)
-        rng = self.np_random
-        if self.servo_noise:
-            self._offset = self.SERVO_OFFSET_STD * rng.standard_normal(4)
-            self._gain = 1.0 + self.SERVO_GAIN_STD * rng.standard_normal(4)
-            self._backlash = rng.uniform(*self.SERVO_BACKLASH, size=4)
-        else:
-            self._offset, self._gain, self._backlash = np.zeros(4), np.ones(4), np.zeros(4)
-        # start: block position ~ N(start_position, start_cov), realised by inverse kinematics with
-        # the gripper pointing down (tilted outward if needed to reach); resampled if out of reach
-        L = np.linalg.cholesky(self.start_cov)
-        q0 = None
-        for _ in range(100):
-            q0 = self._start_configuration(self.start_position + L @ rng.standard_normal(3))
-            if q0 is not None:
-                break
-        if q0 is None:
-            q0 = self._start_configuration(self.start_position)
-        self._gear = q0.copy()
-        self._build_scene(self._n_blocks, q0)
-        self._simulate(0.25)  # let the tower and the arm settle
+        self.servos.calibrate(self.np_random)
+        self._build_scene(self._sample_start(self.np_random))
+        self.servos.simulate(0.25)  # let the tower and the arm settle
         self._goal = np.array([*self.tower_position, (self._n_blocks + 0.5) * B])
         self._time = 0.0
-        self._released = False
         self._stacked = False
         self._rest_position: np.ndarray | None = None
         self._estimate = self.start_position.copy()  # fallback if the block is not seen at the start
@@ -618,15 +386,13 @@ class SPMTLynxArmEnv(gym.Env):
     def step(self, action):
         if self._client is None:
             raise RuntimeError("the environment is closed")
-        if not self._built:
+        if not self.scene.built:
             raise RuntimeError("call reset() before step()")
         a = self._check_action(action)
-        q_from = self._gear.copy()
-        q_to = self._servo_target(a)
-        self._simulate(self.DT, q_from, q_to)
+        self.servos.command(a, self.np_random, self.DT)
         self._time = round(self._time + self.DT, 9)
         self._track()
-        if self.release_time is not None and not self._released and self._time >= self.release_time - 1e-9:
+        if self.release_time is not None and not self.grip.released and self._time >= self.release_time - 1e-9:
             self._release()
         obs, info = self._obs(), self._info()
         reward = -info["cost"]
@@ -647,16 +413,13 @@ class SPMTLynxArmEnv(gym.Env):
 
     def _release(self) -> None:
         """Open the gripper, let the block drop and settle; record where it comes to rest."""
-        p, c = self._p, self._client
-        p.removeConstraint(self._grip, physicsClientId=c)
-        self._set_gripper(self.FINGER_OPEN)
-        self._simulate(self.settle_time)
-        self._released = True
+        self.grip.release()
+        self.servos.simulate(self.settle_time)
         rest = self.block_position()
         self._rest_position = rest
         horizontal = np.linalg.norm(rest[:2] - self.tower_position)
         self._stacked = bool(
-            horizontal < B / 2 and abs(rest[2] - self._goal[2]) < B / 4 and self._tower_stands()
+            horizontal < B / 2 and abs(rest[2] - self._goal[2]) < B / 4 and self.scene.tower_stands()
         )
 
     # ------------------------------------------------------------------ goal-env API (batched)
@@ -682,62 +445,15 @@ class SPMTLynxArmEnv(gym.Env):
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode to the constructor")
             return None
-        if not self._built:
+        if not self.scene.built:
             raise RuntimeError("call reset() before render()")
         if self.render_mode == "human":
             return None
         if self.render_mode == "depth_array":
-            return self._last_depth.astype(np.float32)
-        p = self._p
-        target, distance, yaw, pitch = self.OVERVIEW_CAMERA
-        view = p.computeViewMatrixFromYawPitchRoll(list(target), distance, yaw, pitch, 0.0, 2)
-        proj = p.computeProjectionMatrixFOV(50.0, 640 / 480, 0.05, 5.0)
-        with self._quiet_renderer():
-            _, _, rgba, _, _ = p.getCameraImage(
-                640,
-                480,
-                view,
-                proj,
-                renderer=self._renderer,
-                flags=p.ER_NO_SEGMENTATION_MASK,
-                physicsClientId=self._client,
-            )
-        return np.asarray(rgba, dtype=np.uint8).reshape(480, 640, 4)[..., :3].copy()
+            return self.vision.last_depth.astype(np.float32)
+        return self.scene.render_overview()
 
     def close(self):
-        client = getattr(self, "_client", None)
-        if client is not None and client >= 0:
-            try:
-                if self._p.isConnected(physicsClientId=client):
-                    with self._quiet_renderer():  # the EGL plugin says goodbye on stdout
-                        self._p.disconnect(physicsClientId=client)
-            finally:
-                self._client = None
-                self._built = False
-
-
-@contextlib.contextmanager
-def _quiet_c_output(fds=(1,)):
-    """Silence C-level writes to the given file descriptors inside the block (no-op where impossible).
-
-    PyBullet's EGL plugin reports its OpenGL set-up with ``printf``; library code should not print.
-    """
-    try:
-        libc = ctypes.CDLL(None)
-        sys.stdout.flush()
-        sys.stderr.flush()
-        saved = [os.dup(fd) for fd in fds]
-    except (OSError, AttributeError, TypeError, ValueError):
-        yield
-        return
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        for fd in fds:
-            os.dup2(devnull, fd)
-        yield
-    finally:
-        libc.fflush(None)
-        for fd, keep in zip(fds, saved, strict=True):
-            os.dup2(keep, fd)
-            os.close(keep)
-        os.close(devnull)
+        scene = getattr(self, "scene", None)
+        if scene is not None:
+            scene.close()

@@ -43,6 +43,7 @@ __all__ = [
     "angle_to_pulse",
     "angles_to_action",
     "forward_kinematics",
+    "holding_configuration",
     "inverse_kinematics",
     "pulse_to_angle",
 ]
@@ -126,3 +127,20 @@ def inverse_kinematics(position: np.ndarray, gripper_pitch: float = np.pi) -> np
     if np.any(np.abs(q - JOINT_CENTRE) > np.pi / 2 + 1e-9):
         return None
     return q
+
+
+#: gripper tilts (rad from pointing down) tried by :func:`holding_configuration`, in order: outward first
+HOLDING_TILTS = (0.0, -0.2, -0.4, -0.6, 0.2, 0.4)
+
+
+def holding_configuration(position: np.ndarray) -> np.ndarray | None:
+    """Joint angles `(4,)` that hold the block's centre at ``position`` `(3,)` with the gripper pointing down.
+
+    Where that is out of reach the gripper is tilted (:data:`HOLDING_TILTS`, the tip outward first);
+    ``None`` when no tilt reaches ``position``.
+    """
+    for tilt in HOLDING_TILTS:
+        q = inverse_kinematics(position, np.pi + tilt)
+        if q is not None:
+            return q
+    return None

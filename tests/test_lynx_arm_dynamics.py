@@ -22,7 +22,7 @@ def ideal():
 def test_urdf_matches_al5d_dimensions_and_kinematics(ideal):
     env = ideal
     env.reset(seed=0, options={"n_blocks": 1})
-    c, arm = env._client, env._arm
+    c, arm = env.scene.client, env.scene.arm
     info = {
         p.getJointInfo(arm, j, physicsClientId=c)[1].decode(): p.getJointInfo(arm, j, physicsClientId=c)
         for j in range(p.getNumJoints(arm, physicsClientId=c))
@@ -53,7 +53,7 @@ def test_urdf_matches_al5d_dimensions_and_kinematics(ideal):
         p.getDynamicsInfo(arm, j, physicsClientId=c)[0] for j in range(p.getNumJoints(arm, physicsClientId=c))
     )
     assert 0.3 < moving < 0.7  # links, servos and gripper of the AL5D (0.9 kg with its fixed base)
-    assert p.getDynamicsInfo(env._block, -1, physicsClientId=c)[0] < 0.01  # a foam block: grams
+    assert p.getDynamicsInfo(env.scene.block, -1, physicsClientId=c)[0] < 0.01  # a foam block: grams
     rng = np.random.default_rng(0)
     for _ in range(10):
         q = kin.JOINT_CENTRE + rng.uniform(-0.9, 0.9, 4)
@@ -73,14 +73,14 @@ def test_inverse_kinematics_round_trip():
 def test_servo_speed_and_torque_are_limited(ideal):
     env = ideal
     env.reset(seed=0, options={"n_blocks": 1})
-    c = env._client
+    c = env.scene.client
     target = kin.action_to_angles(np.array([-1.0, 0.0, 0.0, 0.0]))  # a 90 degree base swing
-    env._hold(target, np.zeros(4))
+    env.servos.hold(target, np.zeros(4))
     vmax = 0.0
     for _ in range(60):
         p.stepSimulation(physicsClientId=c)
-        vmax = max(vmax, abs(p.getJointState(env._arm, env._ctrl_idx[0], physicsClientId=c)[1]))
-    limit = p.getJointInfo(env._arm, env._ctrl_idx[0], physicsClientId=c)[11]
+        vmax = max(vmax, abs(p.getJointState(env.scene.arm, env.scene.ctrl_idx[0], physicsClientId=c)[1]))
+    limit = p.getJointInfo(env.scene.arm, env.scene.ctrl_idx[0], physicsClientId=c)[11]
     assert 0.9 * limit < vmax <= limit * 1.02
 
 
@@ -135,7 +135,7 @@ def test_servo_imprecision():
         spread = max(np.linalg.norm(ends[i] - ends[j]) for i in range(3) for j in range(i))
         assert 0.002 < spread < 0.05
         env.reset(seed=0, options={"n_blocks": 1})
-        env.SERVO_JITTER_STD = 0.0  # isolate the backlash
+        env.servos.JITTER_STD = 0.0  # isolate the backlash
         env.step(u - 0.2)
         from_below = env.step(u)[-1]["block_position"]
         env.step(u + 0.2)
@@ -171,8 +171,8 @@ def test_release_drops_the_block_onto_the_tower(k):
         assert np.linalg.norm(rest[:2] - env.tower_position) < B / 2
         assert rest[2] == pytest.approx((k + 0.5) * B, abs=0.004)
         assert info["stacked"]
-        for i, block in enumerate(env._tower):  # the tower still stands
-            pos = p.getBasePositionAndOrientation(block, physicsClientId=env._client)[0]
+        for i, block in enumerate(env.scene.tower):  # the tower still stands
+            pos = p.getBasePositionAndOrientation(block, physicsClientId=env.scene.client)[0]
             assert pos[2] == pytest.approx((i + 0.5) * B, abs=0.003)
     finally:
         env.close()

@@ -137,7 +137,7 @@ def test_back_projecting_the_held_block_recovers_its_centre():
             env._teleport_arm(q)
             truth = env.block_position()
             np.testing.assert_allclose(truth, kin.forward_kinematics(q), atol=1e-6)
-            rgb, depth = env.camera.capture(env._client, env._renderer)
+            rgb, depth = env.camera.capture(env.scene.client, env.scene.renderer_id)
             clean = env.tracker.locate(rgb, depth, BLOCK_COLOURS[1])
             assert clean.found
             err_clean = np.linalg.norm(clean.position - truth)
@@ -171,7 +171,7 @@ def test_lost_block_keeps_last_estimate_and_says_so():
         obs0, info0 = env.reset(seed=4, options={"n_blocks": 1})
         assert info0["tracked"]
         # paint the block grey, like the arm: the tracker cannot find it any more
-        p.changeVisualShape(env._block, -1, rgbaColor=[0.4, 0.4, 0.4, 1], physicsClientId=env._client)
+        p.changeVisualShape(env.scene.block, -1, rgbaColor=[0.4, 0.4, 0.4, 1], physicsClientId=env.scene.client)
         obs, _, _, _, info = env.step(np.array([0.2, 0.0, 0.0, 0.1]))
         assert info["tracked"] is False and info["tracked_pixels"] == 0
         np.testing.assert_array_equal(obs["observation"], obs0["observation"])  # the last estimate
