@@ -40,7 +40,7 @@ train: install
 	@echo "checkpoint, TensorBoard logs (per-trial predicted-vs-incurred cost figures): $(RUN)"
 	@echo "evaluation: $(RUN)/evaluation.json;  view with: make tensorboard"
 
-# Issue 6: the paper's three cart-pole experiments, SEEDS seeds each, with the presets' search settings
+# The paper's three cart-pole experiments, SEEDS seeds each, with the presets' search settings
 # (150 iterations, one restart per search; the run names say restart1). Each run trains (resuming from its checkpoint),
 # then evaluates by the paper's protocol; `make -j2 experiments` keeps both cores busy, and an interrupted
 # campaign continues where it stopped. Several hours per five-target run on a 2-core machine.

@@ -1,6 +1,6 @@
 """Target-conditioned policies: ``u = u_max * squash(pi(p; theta))`` on the policy input ``p``.
 
-The squash is ``sin`` (MATH section 2, the default) or PILCO's ``gSat``, ``(9 sin v + sin 3v) / 8``
+The squash is ``sin`` (the default) or PILCO's ``gSat``, ``(9 sin v + sin 3v) / 8``
 (``squash="sat"``): both are bounded by ``u_max``; ``gSat`` is flatter near its peaks.
 
 The policy input is built from the state ``x`` and the target ``tau`` (both in state space, Eq. 11)
@@ -122,7 +122,7 @@ class AffinePolicy(Policy):
 
 
 class RBFPolicy(Policy):
-    """RBF network: the mean of a deterministic GP (MATH section 5), PILCO's ``conGP``.
+    """RBF network: the mean of a deterministic GP, PILCO's ``conGP``.
 
     ``v_f(p) = sum_k beta_fk exp(-1/2 |(p - c_k) / l|^2)`` with ``beta_f = (K + n^2 I)^{-1} y_f``, where
     the centres ``c: (K, P)``, pseudo-targets ``y: (K, F)`` and the shared lengthscales ``l: (P,)`` are

@@ -1,4 +1,4 @@
-"""Analytic multi-target trajectory prediction (``../shared/design/MATH.md`` section 7).
+"""Analytic multi-target trajectory prediction (the guide's moment-matching page, "one step").
 
 From ``x_t ~ N(m, S)`` one step is a chain of the transforms of :mod:`spmt_rl.moments`, each joined
 to the growing Gaussian ``z`` (so every cross-covariance is kept):
@@ -14,14 +14,14 @@ The expected cost of ``x_{t+1}`` (``t = 0..H-1``; the start state's cost is excl
 the saturating cost on the augmented state with the target's mean as centre. All training targets
 are one leading batch dimension; there is no Python loop over targets or data.
 
-Speed (issue 9, ``benchmarks/bench_propagation.py``): the step is written against the transforms'
+Speed (``benchmarks/bench_propagation.py``): the step is written against the transforms'
 unchecked kernels (:func:`~spmt_rl.moments.transforms.trig_core`, ``sin_core`` or ``sat_core``, the prepared GP) with
 the index tensors built once, and every cross-covariance a transform adds is formed directly from its
 sparse solved cross (a column selection times the expected Jacobian) rather than through a general
 ``join``. The dynamics GP is prepared once per :class:`Propagator`, the policy once per prediction.
 The ``[x, sin/cos]`` Gaussian that the step builds for the policy also gives the cost of ``x_t``,
-so the angles' moments are computed once per step. ``tests/test_agent.py`` checks this step against
-the plain composition of the public transforms and against Monte Carlo.
+so the angles' moments are computed once per step. ``tests/test_propagation.py`` checks this step
+against the plain composition of the public transforms and against Monte Carlo.
 """
 
 from __future__ import annotations
@@ -75,7 +75,9 @@ class Propagator:
         policy: the policy (its parameters receive gradients through :meth:`__call__`).
         factors: GP factors of the dynamics model (``support (N, D_gp)``, ...), with ``inv_kernel``;
             treated as constants (prepared once here).
-        target_cov: `(D, D)` target covariance ``Xi`` in state space (zeros allowed).
+        target_cov: `(D, D)` target covariance ``Xi`` in state space, float64 and exactly symmetric, as
+            :meth:`GoalEnvSpec.check_target_cov <spmt_rl.spec.GoalEnvSpec.check_target_cov>` returns it
+            (zeros allowed). It is not checked again here.
         horizon: ``H`` steps.
     """
 
@@ -89,9 +91,6 @@ class Propagator:
         D, F, A = spec.state_dim, spec.action_dim, len(spec.angle_dims)
         self.spec, self.policy, self.factors, self.horizon = spec, policy, factors, int(horizon)
         self.target_cov = torch.as_tensor(target_cov, dtype=_DT)
-        if self.target_cov.shape != (D, D):
-            raise ValueError(f"target_cov must be ({D}, {D}), got {tuple(self.target_cov.shape)}")
-        self.target_cov = 0.5 * (self.target_cov + self.target_cov.mT)  # exactly symmetric joints below
         ang, plain = list(spec.angle_dims), list(spec.non_angle_dims)
         if factors.support.shape[-1] != len(plain) + 2 * A + F:
             raise ValueError(

@@ -9,39 +9,44 @@ Algorithm 1 of the paper with the multiple-target objective (Eqs. 11-13) and tar
     action, _ = agent.predict(obs)           # uses obs["desired_goal"] as the target
     agent.save("runs/exp1/agent.pt"); agent = SPMTPILCO.load("runs/exp1/agent.pt", env)
 
-Every trial is checkpointed atomically into ``log_dir`` (``checkpoint.pt``); ``SPMTPILCO.load`` of a
-checkpoint followed by ``learn`` continues exactly where it stopped.
+With a ``log_dir``, every trial is logged to TensorBoard and checkpointed atomically there
+(``checkpoint.pt``, :mod:`spmt_rl.agents.checkpoint`); ``SPMTPILCO.load`` of that checkpoint
+followed by ``learn`` continues exactly where it stopped. Progress, logging and checkpoints are
+callbacks (:mod:`spmt_rl.agents.callbacks`).
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import os
 import time
-import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from spmt_rl import __version__
 from spmt_rl.data import transition_dataset
 from spmt_rl.gp import GPModel
+from spmt_rl.optim import minimize_lbfgs
+from spmt_rl.rollout import rollout
 from spmt_rl.spec import GoalEnvSpec
 
-from .policies import Policy, PolicyFeatures, RBFPolicy, make_policy
+from .callbacks import CheckpointCallback, ProgressCallback, TensorBoardCallback
+from .checkpoint import read_checkpoint, restore_agent, save_checkpoint
+from .policies import SQUASHES, Policy, PolicyFeatures, make_policy
 from .propagation import Propagator, Trajectory
 
 __all__ = ["AgentConfig", "SPMTPILCO"]
 
 log = logging.getLogger(__name__)
 _DT = torch.float64
-CHECKPOINT_FORMAT = 1
 TARGET_STRATEGIES = ("utility", "round_robin", "random")
+POLICIES = ("rbf", "affine")
+
+Callback = Callable[["SPMTPILCO", str, dict], "bool | None"]
 
 
 @dataclass
@@ -52,9 +57,9 @@ class AgentConfig:
         training_targets: `(n, T)` training targets (the user's target coordinates, e.g. cart positions).
         target_cov: `(D, D)` target covariance ``Xi`` in state space (zeros: deterministic targets).
         policy: ``"rbf"`` or ``"affine"``.
-        squash: the bounded output map, ``"sin"`` (MATH section 2) or ``"sat"`` (PILCO's ``gSat``).
+        squash: the bounded output map, ``"sin"`` (the default) or ``"sat"`` (PILCO's ``gSat``).
         num_basis: RBF basis functions.
-        horizon: prediction and rollout length in steps.
+        horizon: prediction and rollout length in steps; None: the env's time limit.
         seed: seeds every random choice of the agent (not global RNGs).
         policy_iters: L-BFGS iterations per policy search.
         policy_restarts: further searches per trial, each from the best parameters so far plus
@@ -64,14 +69,15 @@ class AgentConfig:
         target_selection: ``"utility"`` (Eq. 25), ``"round_robin"`` or ``"random"``.
         sparse_threshold, num_inducing: when and how the GP goes sparse.
         random_rollouts: rollouts with uniformly random actions before the first policy search.
+        extra: free-form notes carried with the run (not used by the agent).
     """
 
     training_targets: list[list[float]]
-    target_cov: list[list[float]]
+    target_cov: list[list[float]] | None = None
     policy: str = "rbf"
     squash: str = "sin"
     num_basis: int = 100
-    horizon: int = 40
+    horizon: int | None = None
     seed: int = 0
     policy_iters: int = 50
     policy_restarts: int = 0
@@ -84,6 +90,51 @@ class AgentConfig:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+def _spec_of(env) -> GoalEnvSpec:
+    spec = getattr(getattr(env, "unwrapped", env), "goal_spec", None)
+    if not isinstance(spec, GoalEnvSpec):
+        raise TypeError("env must expose unwrapped.goal_spec (a spmt_rl.spec.GoalEnvSpec)")
+    return spec
+
+
+def _positive_int(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def _checked_config(cfg: AgentConfig, spec: GoalEnvSpec, env) -> AgentConfig:
+    """The one validation of an agent's configuration; returns it normalised (targets `(n, T)` lists,
+    ``Xi`` an exactly symmetric `(D, D)` list, the horizon resolved)."""
+    if len(cfg.training_targets) == 0:
+        raise ValueError("training_targets must not be empty")
+    raw = np.asarray(cfg.training_targets, dtype=np.float64).reshape(len(cfg.training_targets), -1)
+    targets = np.array([spec.check_target(t) for t in raw])
+    xi = spec.check_target_cov(cfg.target_cov)
+    limit = getattr(getattr(env, "spec", None), "max_episode_steps", None)
+    horizon = cfg.horizon if cfg.horizon is not None else limit
+    if horizon is None:
+        raise ValueError("horizon: the env has no time limit (make it with gym.make), so pass horizon=")
+    horizon = _positive_int("horizon", horizon)
+    if limit is not None and horizon > limit:
+        raise ValueError(f"horizon {horizon} exceeds the env's time limit of {limit} steps")
+    if cfg.policy not in POLICIES:
+        raise ValueError(f"unknown policy {cfg.policy!r}; choose one of {POLICIES}")
+    if cfg.squash not in SQUASHES:
+        raise ValueError(f"unknown squash {cfg.squash!r}; choose one of {SQUASHES}")
+    if cfg.target_selection not in TARGET_STRATEGIES:
+        raise ValueError(f"target_selection must be one of {TARGET_STRATEGIES}, got {cfg.target_selection!r}")
+    for name in ("num_basis", "policy_iters", "gp_iters", "sparse_threshold", "num_inducing", "random_rollouts"):
+        _positive_int(name, getattr(cfg, name))
+    if isinstance(cfg.seed, bool) or not isinstance(cfg.seed, int | np.integer) or cfg.seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {cfg.seed!r}")
+    if isinstance(cfg.policy_restarts, bool) or cfg.policy_restarts < 0 or not np.isfinite(cfg.restart_noise) \
+            or not cfg.restart_noise >= 0:
+        raise ValueError("policy_restarts and restart_noise must be >= 0, got "
+                         f"{cfg.policy_restarts} and {cfg.restart_noise}")  # fmt: skip
+    return replace(cfg, training_targets=targets.tolist(), target_cov=xi.tolist(), horizon=horizon, seed=int(cfg.seed))
+
+
 class SPMTPILCO:
     """Multiple-target PILCO agent in the Stable-Baselines3 style (see the module docstring).
 
@@ -92,7 +143,7 @@ class SPMTPILCO:
         training_targets: sequence of targets (scalars for 1-D targets, or `(n, T)`).
         target_cov: `(D, D)` target covariance in state space, or None for zeros.
         policy: ``"rbf"`` (default, 100 basis functions) or ``"affine"``.
-        horizon: steps per rollout and prediction (default: the env's time limit, else 40).
+        horizon: steps per rollout and prediction (default: the env's time limit).
         seed: seed of the agent's random choices.
         log_dir: run directory for TensorBoard logs and checkpoints (None: no logging, no checkpoints).
         progress: show progress bars.
@@ -111,31 +162,19 @@ class SPMTPILCO:
         progress: bool = True,
         **config,
     ):
-        spec = self._spec_of(env)
-        if len(training_targets) == 0:
-            raise ValueError("training_targets must not be empty")
-        raw = np.asarray(training_targets, dtype=np.float64).reshape(len(training_targets), -1)
-        targets = np.array([spec.check_target(t) for t in raw])
-        D = spec.state_dim
-        xi = np.zeros((D, D)) if target_cov is None else np.asarray(target_cov, dtype=np.float64)
-        if xi.shape != (D, D) or not np.allclose(xi, xi.T) or np.linalg.eigvalsh(xi).min() < -1e-12:
-            raise ValueError(f"target_cov must be a symmetric PSD ({D}, {D}) matrix in state space")
-        if horizon is None:
-            horizon = getattr(getattr(env, "spec", None), "max_episode_steps", None) or 40
-        self.config = AgentConfig(
-            training_targets=targets.tolist(), target_cov=xi.tolist(), policy=policy, horizon=int(horizon),
-            seed=int(seed), **config,
-        )  # fmt: skip
-        if self.config.target_selection not in TARGET_STRATEGIES:
-            raise ValueError(f"target_selection must be one of {TARGET_STRATEGIES}")
-        if self.config.policy_restarts < 0 or not self.config.restart_noise >= 0:
-            raise ValueError("policy_restarts and restart_noise must be >= 0, got "
-                             f"{self.config.policy_restarts} and {self.config.restart_noise}")
+        unknown = set(config) - set(AgentConfig.__dataclass_fields__)
+        if unknown:
+            raise TypeError(f"unknown agent settings {sorted(unknown)}; see AgentConfig")
+        cfg = AgentConfig(training_targets=list(training_targets), target_cov=target_cov, policy=policy,
+                          horizon=horizon, seed=seed, **config)  # fmt: skip
+        spec = _spec_of(env)
+        self.config = _checked_config(cfg, spec, env)
         self.env, self.spec = env, spec
         self.log_dir = Path(log_dir) if log_dir is not None else None
         self.progress = progress
         self.generator = torch.Generator().manual_seed(self.config.seed)
         self.np_rng = np.random.default_rng(self.config.seed)
+        self.target_cov = torch.tensor(self.config.target_cov, dtype=_DT)
         self.features = PolicyFeatures(spec)
         self.model = GPModel(
             spec.state_dim + len(spec.angle_dims) + spec.action_dim, spec.state_dim,
@@ -145,16 +184,17 @@ class SPMTPILCO:
         self.policy = self._new_policy()
         self.rollouts: list[dict[str, np.ndarray]] = []  # states, actions, next_states, costs, target
         self.history: list[dict[str, Any]] = []
-        self._writer = None
+        #: predicted state and cost distributions of the last rollout's target (None after a random one)
+        self.last_prediction: dict[str, np.ndarray] | None = None
+        self._callbacks: list[Callback] = []
+
+    @classmethod
+    def from_config(cls, env, config: AgentConfig, **kwargs) -> SPMTPILCO:
+        """An agent from an :class:`AgentConfig` (``kwargs``: ``log_dir``, ``progress``)."""
+        cfg = {k: getattr(config, k) for k in AgentConfig.__dataclass_fields__}
+        return cls(env, cfg.pop("training_targets"), cfg.pop("target_cov"), **cfg, **kwargs)
 
     # ----------------------------------------------------------------- construction helpers
-    @staticmethod
-    def _spec_of(env) -> GoalEnvSpec:
-        spec = getattr(getattr(env, "unwrapped", env), "goal_spec", None)
-        if not isinstance(spec, GoalEnvSpec):
-            raise TypeError("env must expose unwrapped.goal_spec (a spmt_rl.spec.GoalEnvSpec)")
-        return spec
-
     @property
     def training_targets(self) -> np.ndarray:
         """`(n, T)` training targets."""
@@ -172,14 +212,8 @@ class SPMTPILCO:
             spec.start_mean, spec.start_cov, size=n), dtype=_DT)  # fmt: skip
         idx = torch.randint(len(self.training_targets), (n,), generator=self.generator)
         samples = self.features(x0, self.target_states[idx])
-        return make_policy(
-            cfg.policy,
-            self.features,
-            num_basis=cfg.num_basis,
-            centre_samples=samples,
-            generator=self.generator,
-            squash=cfg.squash,
-        )
+        return make_policy(cfg.policy, self.features, num_basis=cfg.num_basis, centre_samples=samples,
+                           generator=self.generator, squash=cfg.squash)  # fmt: skip
 
     # ----------------------------------------------------------------- acting
     def act(self, state, target) -> np.ndarray:
@@ -220,35 +254,21 @@ class SPMTPILCO:
 
     # ----------------------------------------------------------------- learning
     def _propagator(self) -> Propagator:
-        return Propagator(
-            self.spec,
-            self.policy,
-            self.model.factors(),
-            torch.tensor(self.config.target_cov),
-            self.config.horizon,
-        )
+        return Propagator(self.spec, self.policy, self.model.factors(), self.target_cov, self.config.horizon)
 
     def _rollout(self, target: np.ndarray, random_actions: bool) -> dict[str, np.ndarray]:
-        env, F = self.env, self.spec.action_dim
         seed = int(self.np_rng.integers(2**31 - 1))
-        obs, _ = env.reset(seed=seed, options={"target": target if len(target) > 1 else float(target[0])})
-        states, actions, nexts, costs = [], [], [], []
-        for _ in range(self.config.horizon):
-            x = obs["observation"]
-            if random_actions:
-                u = self.np_rng.uniform(-1, 1, size=F) * self.spec.action_bound
-            else:
-                u = self.act(x, target)
-            obs, _, terminated, truncated, info = env.step(u.astype(np.float32))
-            states.append(x)
-            actions.append(u)
-            nexts.append(obs["observation"])
-            costs.append(info.get("cost", np.nan))
-            if terminated or truncated:
-                break
+        if random_actions:
+            F, bound = self.spec.action_dim, self.spec.action_bound
+
+            def policy_fn(states, targets):
+                return self.np_rng.uniform(-1, 1, size=(len(states), F)) * bound
+        else:
+            policy_fn = self.act
+        ep = rollout(self.env, policy_fn, target, self.config.horizon, seed=seed)
         return {
-            "states": np.array(states), "actions": np.array(actions), "next_states": np.array(nexts),
-            "costs": np.array(costs, dtype=np.float64), "target": np.asarray(target, dtype=np.float64),
+            "states": ep.states[0], "actions": ep.actions[0], "next_states": ep.next_states[0],
+            "costs": ep.costs[0], "target": np.asarray(target, dtype=np.float64),
         }  # fmt: skip
 
     def _dataset(self):
@@ -263,65 +283,37 @@ class SPMTPILCO:
         traj = prop(self.spec.start_mean, self.spec.start_cov, self.target_states)
         return traj.cost_means.sum(-1).mean(), traj
 
+    def _emit(self, event: str, info: dict[str, Any]) -> bool:
+        """Call every callback; False if one asked to stop."""
+        go = True
+        for cb in self._callbacks:
+            if cb(self, event, info) is False:
+                go = False
+        return go
+
     def optimize_policy(self, max_iter: int | None = None) -> dict[str, Any]:
         """Minimise the objective over the policy parameters with L-BFGS (strong Wolfe).
 
         A non-finite loss or gradient, or a failed factorisation in the prediction (a line-search trial
         point far outside the sensible range), restores the best parameters seen and ends the search
-        with a warning.
+        with a warning (:func:`spmt_rl.optim.minimize_lbfgs`).
         """
         prop = self._propagator()
         params = [p for p in self.policy.parameters() if p.requires_grad]
         max_iter = max_iter or self.config.policy_iters
-        opt = torch.optim.LBFGS(
-            params,
-            lr=1.0,
-            max_iter=max_iter,
-            line_search_fn="strong_wolfe",
-            tolerance_grad=1e-6,
-            tolerance_change=1e-9,
-            history_size=20,
-        )
-        best = {"loss": math.inf, "state": [p.detach().clone() for p in params], "evals": 0}
-        bar = _progress(self.progress, total=max_iter, desc="policy search", leave=False)
+        self._emit("search_start", {"max_iter": max_iter})
 
-        class _Stop(Exception):
-            pass
+        def on_eval(iteration: int, best: float) -> None:
+            self._emit("search_step", {"iteration": iteration, "max_iter": max_iter, "objective": best})
 
-        def closure():
-            opt.zero_grad()
-            best["evals"] += 1
-            try:
-                loss, _ = self.objective(prop)
-                if not torch.isfinite(loss):
-                    raise _Stop(f"non-finite objective {loss.item()}")
-                loss.backward()
-            except torch.linalg.LinAlgError as e:  # e.g. a covariance no longer PD at an extreme trial point
-                raise _Stop(f"linear algebra failed in the prediction ({e})") from None
-            if not all(torch.isfinite(p.grad).all() for p in params):
-                raise _Stop("non-finite gradient")
-            if loss.item() < best["loss"]:
-                best["loss"], best["state"] = loss.item(), [p.detach().clone() for p in params]
-            if bar is not None:
-                bar.n = opt.state[opt._params[0]].get("n_iter", 0)
-                bar.set_postfix(J=f"{best['loss']:.3f}")
-                bar.refresh()
-            return loss
-
-        try:
-            opt.step(closure)
-        except _Stop as e:
-            warnings.warn(
-                f"policy search stopped early: {e}; restored the best parameters",
-                RuntimeWarning,
-                stacklevel=2,
-            )
-        finally:
-            if bar is not None:
-                bar.close()
-        _assign(params, best["state"])
-        iters = int(opt.state[opt._params[0]].get("n_iter", 0))
-        return {"objective": best["loss"], "iterations": iters, "evaluations": best["evals"]}
+        res = minimize_lbfgs(
+            params, lambda: self.objective(prop)[0], max_iter=max_iter, tolerance_grad=1e-6,
+            tolerance_change=1e-9, catch=(torch.linalg.LinAlgError,),
+            catch_reason="linear algebra failed in the prediction", name="policy search", on_eval=on_eval,
+        )  # fmt: skip
+        out = {"objective": res.loss, "iterations": res.iterations, "evaluations": res.evaluations}
+        self._emit("search_end", out)
+        return out
 
     def search_policy(self) -> dict[str, Any]:
         """:meth:`optimize_policy`, then ``policy_restarts`` more searches from perturbed copies of the best
@@ -362,9 +354,7 @@ class SPMTPILCO:
             state_covs = self.predict_trajectory(self.training_targets)["state_cov"]
         return np.clip(np.linalg.det(state_covs[:, 1:]), 0, None).sum(-1)
 
-    def select_target(
-        self, trial: int, state_covs: np.ndarray | None = None
-    ) -> tuple[int, np.ndarray | None]:
+    def select_target(self, trial: int, state_covs: np.ndarray | None = None) -> tuple[int, np.ndarray | None]:
         """Index of the training target for the next rollout, and the utilities (``"utility"`` only)."""
         n = len(self.training_targets)
         rule = self.config.target_selection
@@ -377,217 +367,100 @@ class SPMTPILCO:
         probs = u / total if total > 0 and np.isfinite(total) else np.full(n, 1.0 / n)
         return int(self.np_rng.choice(n, p=probs)), u
 
-    def learn(self, n_trials: int, callback: Callable[[SPMTPILCO, str, dict], bool | None] | None = None):
+    def _default_callbacks(self) -> list[Callback]:
+        cbs: list[Callback] = [ProgressCallback()] if self.progress else []
+        if self.log_dir is not None:
+            cbs += [TensorBoardCallback(self.log_dir), CheckpointCallback(self.log_dir / "checkpoint.pt")]
+        return cbs
+
+    def learn(self, n_trials: int, callback: Callback | Sequence[Callback] | None = None) -> SPMTPILCO:
         """Run trials until ``n_trials`` have been done in total (random rollouts count as trials).
 
-        Each trial: fit the GP on all data, search the policy, pick a target, roll out, log, checkpoint.
-        ``callback(agent, event, info)`` is called after ``"model_fit"``, ``"policy_search"`` and
-        ``"rollout"``; returning False stops learning. Returns ``self``.
+        Each trial: fit the GP on all data, search the policy, pick a target, roll out, record.
+        ``callback(agent, event, info)`` (one or a list; see :mod:`spmt_rl.agents.callbacks` for the
+        events) runs after the agent's own progress, TensorBoard and checkpoint callbacks; returning
+        False after ``"model_fit"``, ``"policy_search"`` or ``"rollout"`` stops learning. Returns ``self``.
         """
-        cfg = self.config
-        bar = _progress(
-            self.progress, total=n_trials, desc="trials", initial=min(len(self.rollouts), n_trials)
-        )
+        n_trials = _positive_int("n_trials", n_trials)
+        extra = [] if callback is None else list(callback) if isinstance(callback, Sequence) else [callback]
+        self._callbacks = self._default_callbacks() + extra
+        self._emit("learn_start", {"n_trials": n_trials})
         try:
-            while len(self.rollouts) < min(cfg.random_rollouts, n_trials):
-                k = len(self.rollouts) % len(self.training_targets)
-                t0 = time.perf_counter()
-                self.rollouts.append(self._rollout(self.training_targets[k], random_actions=True))
-                rec = {
-                    "trial": len(self.rollouts) - 1,
-                    "kind": "random",
-                    "target_index": k,
-                    "rollout_s": time.perf_counter() - t0,
-                    "cost_sum": float(self.rollouts[-1]["costs"].sum()),
-                }
-                self._end_trial(rec, predicted=None)
-                if bar is not None:
-                    bar.update(1)
-                if callback is not None and callback(self, "rollout", rec) is False:
-                    return self
-            while len(self.rollouts) < n_trials:
-                trial = len(self.rollouts)
-                rec: dict[str, Any] = {"trial": trial, "kind": "policy"}
-                t0 = time.perf_counter()
-                X, Y = self._dataset()
-                fit = self.model.fit(X, Y)
-                rec.update(
-                    model_fit_s=time.perf_counter() - t0,
-                    nll=fit.nll,
-                    gp_iterations=fit.iterations,
-                    sparse=fit.sparse,
-                    num_data=fit.num_data,
-                )
-                if callback is not None and callback(self, "model_fit", rec) is False:
-                    return self
-                t0 = time.perf_counter()
-                search = self.search_policy()
-                rec.update(
-                    policy_search_s=time.perf_counter() - t0, **{f"policy_{k}": v for k, v in search.items()}
-                )
-                if callback is not None and callback(self, "policy_search", rec) is False:
-                    return self
-                pred_all = self.predict_trajectory(self.training_targets)
-                k, util = self.select_target(trial, pred_all["state_cov"])
-                predicted = {name: value[k] for name, value in pred_all.items()}
-                sums = pred_all["cost_mean"].sum(-1)
-                rec.update(
-                    target_index=k,
-                    utilities=None if util is None else util.tolist(),
-                    predicted_cost_sums=sums.tolist(),
-                    predicted_cost_sum=float(sums.mean()),
-                    predicted_cost_sum_rollout_target=float(sums[k]),
-                )
-                t0 = time.perf_counter()
-                self.rollouts.append(self._rollout(self.training_targets[k], random_actions=False))
-                rec.update(
-                    rollout_s=time.perf_counter() - t0, cost_sum=float(self.rollouts[-1]["costs"].sum())
-                )
-                self._end_trial(rec, predicted)
-                if bar is not None:
-                    bar.update(1)
-                if callback is not None and callback(self, "rollout", rec) is False:
-                    return self
+            self._learn(n_trials)
         finally:
-            if bar is not None:
-                bar.close()
-            if self._writer is not None:
-                self._writer.flush()
+            self._emit("learn_end", {})
+            self._callbacks = []
         return self
 
-    # ----------------------------------------------------------------- logging and checkpoints
-    def _end_trial(self, rec: dict[str, Any], predicted: dict[str, np.ndarray] | None) -> None:
+    def _learn(self, n_trials: int) -> None:
+        cfg = self.config
+        while len(self.rollouts) < min(cfg.random_rollouts, n_trials):
+            k = len(self.rollouts) % len(self.training_targets)
+            t0 = time.perf_counter()
+            self.rollouts.append(self._rollout(self.training_targets[k], random_actions=True))
+            rec = {"trial": len(self.rollouts) - 1, "kind": "random", "target_index": k,
+                   "rollout_s": time.perf_counter() - t0, "cost_sum": float(self.rollouts[-1]["costs"].sum())}
+            self.last_prediction = None
+            if not self._end_trial(rec):
+                return
+        while len(self.rollouts) < n_trials:
+            trial = len(self.rollouts)
+            rec: dict[str, Any] = {"trial": trial, "kind": "policy"}
+            t0 = time.perf_counter()
+            fit = self.model.fit(*self._dataset())
+            rec.update(model_fit_s=time.perf_counter() - t0, nll=fit.nll, gp_iterations=fit.iterations,
+                       sparse=fit.sparse, num_data=fit.num_data)  # fmt: skip
+            if not self._emit("model_fit", rec):
+                return
+            t0 = time.perf_counter()
+            search = self.search_policy()
+            rec.update(policy_search_s=time.perf_counter() - t0, **{f"policy_{k}": v for k, v in search.items()})
+            if not self._emit("policy_search", rec):
+                return
+            pred_all = self.predict_trajectory(self.training_targets)
+            k, util = self.select_target(trial, pred_all["state_cov"])
+            sums = pred_all["cost_mean"].sum(-1)
+            rec.update(target_index=k, utilities=None if util is None else util.tolist(),
+                       predicted_cost_sums=sums.tolist(), predicted_cost_sum=float(sums.mean()),
+                       predicted_cost_sum_rollout_target=float(sums[k]))  # fmt: skip
+            t0 = time.perf_counter()
+            self.rollouts.append(self._rollout(self.training_targets[k], random_actions=False))
+            rec.update(rollout_s=time.perf_counter() - t0, cost_sum=float(self.rollouts[-1]["costs"].sum()))
+            self.last_prediction = {name: value[k] for name, value in pred_all.items()}
+            if not self._end_trial(rec):
+                return
+
+    def _end_trial(self, rec: dict[str, Any]) -> bool:
         rec["target"] = self.training_targets[rec["target_index"]].tolist()
         self.history.append(rec)
         log.info("trial %d (%s): cost sum %.3f", rec["trial"], rec["kind"], rec["cost_sum"])
-        if self.log_dir is None:
-            return
-        from .logging import log_trial
+        return self._emit("rollout", rec)
 
-        if self._writer is None:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.log_dir.mkdir(parents=True, exist_ok=True)
-            self._writer = SummaryWriter(str(self.log_dir))
-            if rec["trial"] == 0:
-                self._writer.add_text("config", _config_markdown(self.config), 0)
-        log_trial(self._writer, self, rec, predicted)
-        self.save(self.log_dir / "checkpoint.pt")
-
-    def state_dict(self) -> dict[str, Any]:
-        """Everything needed to resume: config, data, GP and policy state, RNG states, history."""
-        return {
-            "format": CHECKPOINT_FORMAT,
-            "package_version": __version__,
-            "config": asdict(self.config),
-            "spec_state_names": list(self.spec.state_names),
-            "rollouts": [{k: torch.as_tensor(v) for k, v in r.items()} for r in self.rollouts],
-            "model": self.model.state_dict() if self.model.num_data else None,
-            "policy": {k: v.detach().clone() for k, v in self.policy.state_dict().items()},
-            "torch_rng": self.generator.get_state(),
-            "numpy_rng": _np_rng_state(self.np_rng),
-            "history": [_plain(h) for h in self.history],
-        }
-
+    # ----------------------------------------------------------------- persistence
     def save(self, path: str | os.PathLike) -> None:
-        """Write a checkpoint atomically (temporary file, then rename)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        torch.save(self.state_dict(), tmp)
-        os.replace(tmp, path)
+        """Write a checkpoint atomically (:func:`spmt_rl.agents.checkpoint.save_checkpoint`)."""
+        save_checkpoint(self, path)
 
     @classmethod
     def load(cls, path: str | os.PathLike, env=None, **kwargs) -> SPMTPILCO:
         """Restore an agent from :meth:`save` (or a run's ``checkpoint.pt``); ``env`` is needed to act/learn.
 
         Loading uses ``torch.load(weights_only=True)``: a checkpoint cannot execute code.
+        ``kwargs``: ``log_dir``, ``progress``.
 
         Raises:
             ValueError: the file is corrupt, not a checkpoint, or of an incompatible format or environment.
         """
-        try:
-            state = torch.load(path, weights_only=True)
-        except Exception as e:  # noqa: BLE001 - torch raises many types for corrupt files
-            raise ValueError(f"cannot read checkpoint {path}: {e}") from e
-        if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-            found = state.get("format") if isinstance(state, dict) else type(state).__name__
-            raise ValueError(
-                f"{path} is not an spmt-rl checkpoint of format {CHECKPOINT_FORMAT} (found {found})"
-            )
+        state = read_checkpoint(path, AgentConfig)
         if env is None:
             raise ValueError("SPMTPILCO.load needs the env (its goal_spec defines the agent's layout)")
-        spec = cls._spec_of(env)
-        if list(spec.state_names) != list(state["spec_state_names"]):
-            raise ValueError(
-                f"checkpoint is for states {state['spec_state_names']}, env has {spec.state_names}"
-            )
-        cfg = dict(state["config"])
-        targets, xi = cfg.pop("training_targets"), cfg.pop("target_cov")
-        policy, horizon, seed = cfg.pop("policy"), cfg.pop("horizon"), cfg.pop("seed")
-        agent = cls(env, targets, xi, policy=policy, horizon=horizon, seed=seed, **cfg, **kwargs)
-        agent.rollouts = [{k: v.numpy() for k, v in r.items()} for r in state["rollouts"]]
-        if state["model"] is not None:
-            agent.model.load_state_dict(state["model"])
-        if isinstance(agent.policy, RBFPolicy):
-            agent.policy.centres.data = torch.zeros_like(state["policy"]["centres"])
-            agent.policy.targets.data = torch.zeros_like(state["policy"]["targets"])
-        agent.policy.load_state_dict(state["policy"])
-        agent.generator.set_state(state["torch_rng"])
-        agent.np_rng.bit_generator.state = _np_rng_from_state(state["numpy_rng"])
-        agent.history = list(state["history"])
+        agent = cls.from_config(env, state["config"], **kwargs)
+        restore_agent(agent, state)
         return agent
 
 
-# --------------------------------------------------------------------------------- helpers
 def _assign(params: list[torch.Tensor], values: list[torch.Tensor]) -> None:
     """Copy ``values`` into the parameters ``params`` (outside autograd)."""
     with torch.no_grad():
         for p, v in zip(params, values, strict=True):
             p.copy_(v)
-
-
-def _progress(enabled: bool, **kwargs):
-    if not enabled:
-        return None
-    from tqdm.auto import tqdm
-
-    return tqdm(**kwargs)
-
-
-def _np_rng_state(rng: np.random.Generator) -> dict:
-    st = rng.bit_generator.state
-    return {
-        "bit_generator": st["bit_generator"],
-        "state": str(st["state"]["state"]),
-        "inc": str(st["state"]["inc"]),
-        "has_uint32": int(st["has_uint32"]),
-        "uinteger": int(st["uinteger"]),
-    }
-
-
-def _np_rng_from_state(d: dict) -> dict:
-    return {
-        "bit_generator": d["bit_generator"],
-        "state": {"state": int(d["state"]), "inc": int(d["inc"])},
-        "has_uint32": d["has_uint32"],
-        "uinteger": d["uinteger"],
-    }
-
-
-def _plain(x):
-    """Recursively convert numpy scalars/arrays to plain Python (for weights_only checkpoints)."""
-    if isinstance(x, dict):
-        return {k: _plain(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_plain(v) for v in x]
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    return x
-
-
-def _config_markdown(cfg: AgentConfig) -> str:
-    rows = "\n".join(f"| {k} | `{v}` |" for k, v in asdict(cfg).items())
-    return f"| option | value |\n|---|---|\n{rows}"

@@ -8,8 +8,9 @@ the policy parameters. The model is a GP fitted to random-action cart-pole rollo
 
 Cases: ``N in {200, 700}`` transitions (700 is above the sparse threshold: SGPR with ``M = 300``
 inducing inputs, so the moment matching runs on 300 support points), ``{1, 5}`` targets, policy
-affine or RBF (100 basis functions). The first row (N = 200, 1 target, affine) is the anchor of
-issue 9: the original MATLAB PILCO under GNU Octave takes 0.62 s there on this machine type.
+affine or RBF (100 basis functions). The first row (N = 200, 1 target, affine) is the case that was
+compared with the original MATLAB PILCO under GNU Octave (``docs/results/benchmarks.md``); that
+comparison needs both programs timed in the same run, so this script prints no ratio against it.
 
 Per case: median and minimum wall time of J + dJ over ``--repeats`` evaluations (after one warm-up),
 the minimum process CPU time of one evaluation (all threads; on a shared virtual machine this is less
@@ -246,10 +247,6 @@ def main(argv=None) -> int:
         if r["targets"] > 1 and (r["n"], r["policy"]) in base:
             print(f"N={r['n']} {r['policy']}: {r['targets']} targets cost "
                   f"{r['time_s'] / base[(r['n'], r['policy'])]:.2f}x one target")
-    anchor = next((r for r in rows if (r["n"], r["targets"], r["policy"]) == (200, 1, "affine")), None)
-    if anchor:
-        print(f"anchor (N=200, 1 target, affine): {anchor['time_s']:.3f} s = "
-              f"{0.62 / anchor['time_s']:.1f}x faster than MATLAB PILCO under Octave (0.62 s)")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"torch": torch.__version__, "threads": torch.get_num_threads(), "gemm_flops": gemm,

@@ -1,24 +1,10 @@
 """Goal-conditioned Gymnasium environments of spmt-rl (installed as ``spmt_rl.envs``).
 
-Importing :mod:`spmt_rl` registers them, so ``gym.make("SPMTCartPole-v0")`` works after
-``import spmt_rl`` and ``gym.make("spmt_rl:SPMTCartPole-v0")`` works without it. Entry points are
-strings, so registering imports neither the physics nor PyBullet.
+* ``SPMTCartPole-v0`` (:mod:`spmt_rl.envs.cartpole`): cart-pole swing-up and balance over a target
+  cart position, with a vectorised twin for many rollouts at once.
+* ``SPMTLynxArm-v0`` (:mod:`spmt_rl.envs.lynx_arm`): a PyBullet low-cost arm stacking foam blocks,
+  observed by a simulated depth camera.
+
+``import spmt_rl`` registers both (:mod:`spmt_rl.registration`). Each env describes itself to a
+learner through ``env.unwrapped.goal_spec`` (:class:`spmt_rl.spec.GoalEnvSpec`).
 """
-
-from gymnasium.envs.registration import register, registry
-
-_ENVS = {
-    "SPMTCartPole-v0": dict(
-        entry_point="spmt_rl.envs.cartpole:SPMTCartPoleEnv",
-        vector_entry_point="spmt_rl.envs.cartpole:SPMTCartPoleVectorEnv",
-        max_episode_steps=40,  # 4 s at 10 Hz (paper section 5.1)
-    ),
-    "SPMTLynxArm-v0": dict(
-        entry_point="spmt_rl.envs.lynx_arm:SPMTLynxArmEnv",
-        max_episode_steps=10,  # 5 s at 2 Hz (paper section 5.2)
-    ),
-}
-
-for _id, _kwargs in _ENVS.items():
-    if _id not in registry:
-        register(id=_id, **_kwargs)

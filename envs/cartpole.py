@@ -1,4 +1,4 @@
-"""Goal-conditioned cart-pole swing-up (paper section 5.1; ``../shared/design/MATH.md`` section 8).
+"""Goal-conditioned cart-pole swing-up (paper section 5.1; ``docs/guide/envs.md``).
 
 A uniform rod hangs from a cart on an infinite track. A horizontal force moves the cart; the task is
 to swing the rod up and balance it with its tip at ``(tau, l)``, i.e. upright above a target cart
@@ -22,6 +22,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from spmt_rl.registration import ENVIRONMENTS
 from spmt_rl.spec import GoalEnvSpec
 
 __all__ = [
@@ -70,7 +71,7 @@ class CartPoleParams:
 
 
 def cartpole_derivatives(state: np.ndarray, force: np.ndarray, p: CartPoleParams) -> np.ndarray:
-    """Time derivative of the state ``(x, x_dot, theta_dot, theta)`` under a force (MATH section 8).
+    """Time derivative of the state ``(x, x_dot, theta_dot, theta)`` under a force.
 
     Args:
         state: `(..., 4)`; ``theta = 0`` hangs down.
@@ -408,7 +409,7 @@ class SPMTCartPoleVectorEnv(_GoalCartPoleMixin, VectorEnv):
     def __init__(
         self,
         num_envs: int = 1,
-        max_episode_steps: int = 40,
+        max_episode_steps: int | None = None,
         render_mode: str | None = None,
         obs_noise_std: float = 0.01,
         cost_width: float = 0.25,
@@ -422,6 +423,8 @@ class SPMTCartPoleVectorEnv(_GoalCartPoleMixin, VectorEnv):
             )
         self._setup(params, cost_width, obs_noise_std)
         self.num_envs = int(num_envs)
+        if max_episode_steps is None:  # the registered time limit
+            max_episode_steps = ENVIRONMENTS["SPMTCartPole-v0"]["max_episode_steps"]
         self.max_episode_steps = int(max_episode_steps)
         self.render_mode = render_mode
         self.single_observation_space = self._single_observation_space

@@ -41,6 +41,7 @@ from linear_operator.utils.errors import NanError, NotPSDError
 
 from spmt_rl.moments import GPFactors
 from spmt_rl.moments.gp import _se_kernel
+from spmt_rl.optim import minimize_lbfgs
 
 __all__ = ["FitResult", "GPModel", "robust_cholesky"]
 
@@ -288,8 +289,8 @@ class GPModel:
             X, Y: new data `(N, D)`, `(N, E)` (optional: refit on the current data).
             max_iter: L-BFGS iterations (default: the model's ``max_iter``).
 
-        A non-finite loss or a failed Cholesky ends the search with a warning and the last good
-        hyperparameters restored.
+        A non-finite loss or a failed Cholesky ends the search with a warning and the best
+        hyperparameters seen restored (:func:`spmt_rl.optim.minimize_lbfgs`).
         """
         if X is not None or Y is not None:
             if X is None or Y is None:
@@ -299,50 +300,19 @@ class GPModel:
         model = self._model
         model.train()
         params = [p for p in model.parameters() if p.requires_grad]
-        opt = torch.optim.LBFGS(
-            params, lr=1.0, max_iter=max_iter or self.max_iter, line_search_fn="strong_wolfe",
-            tolerance_grad=1e-7, tolerance_change=1e-10, history_size=20,
-        )  # fmt: skip
         n = self.num_data
-        best = {"loss": math.inf, "state": [p.detach().clone() for p in params]}
-        failure: list[str] = []
-
-        def closure():
-            opt.zero_grad()
-            try:
-                loss = self._nll() + self.penalty() / n
-            except (NotPSDError, NanError) as e:  # e.g. a line-search trial step with extreme hyperparameters
-                failure.append(f"Cholesky failed ({e})")
-                raise _StopFit from e
-            if not torch.isfinite(loss):
-                failure.append(f"non-finite loss {loss.item()}")
-                raise _StopFit
-            loss.backward()
-            if not all(torch.isfinite(p.grad).all() for p in params if p.grad is not None):
-                failure.append("non-finite gradient")
-                raise _StopFit
-            if loss.item() < best["loss"]:
-                best["loss"] = loss.item()
-                best["state"] = [p.detach().clone() for p in params]
-            return loss
-
         with self._settings():
-            try:
-                opt.step(closure)
-            except _StopFit:
-                warnings.warn(
-                    f"GP fit stopped early: {failure[-1]}; restored the best hyperparameters",
-                    RuntimeWarning, stacklevel=2,
-                )  # fmt: skip
+            res = minimize_lbfgs(
+                params, lambda: self._nll() + self.penalty() / n, max_iter=max_iter or self.max_iter,
+                tolerance_grad=1e-7, tolerance_change=1e-10, catch=(NotPSDError, NanError),
+                catch_reason="Cholesky failed", name="GP fit",
+            )  # fmt: skip
             with torch.no_grad():
-                for p, v in zip(params, best["state"], strict=True):
-                    p.copy_(v)
                 nll = self._nll().item()
                 pen = (self.penalty() / n).item()
         model.eval()
         self._factors = None
-        iters = opt.state[opt._params[0]].get("n_iter", 0)
-        return FitResult(nll=nll, penalty=pen, iterations=int(iters), sparse=self.is_sparse, num_data=n)
+        return FitResult(nll=nll, penalty=pen, iterations=res.iterations, sparse=self.is_sparse, num_data=n)
 
     # ----------------------------------------------------------------- hyperparameters
     @property
@@ -457,6 +427,3 @@ class GPModel:
         self._model.eval()
         self._factors = None
 
-
-class _StopFit(Exception):
-    """Internal: abort an L-BFGS step from inside its closure."""

@@ -13,7 +13,7 @@ Conventions
 * The *target* ``tau`` (``T`` numbers, :attr:`target_names`) is what a user asks for; its state-space
   image is ``target_state(tau) = target_offset + target_embedding @ tau`` (a state in which the task
   is solved). Its augmented image is the cost's centre.
-* The cost is saturating (``../shared/design/MATH.md`` section 4) on the augmented state:
+* The cost is saturating (``docs/guide/moments.md``) on the augmented state:
   ``c(z) = 1 - exp(-(z - z*)^T W (z - z*) / (2 w^2))`` with ``W = cost_weight`` and ``w = cost_width``.
 * The Gymnasium ``desired_goal`` observation maps to the target linearly:
   ``tau = goal_to_target @ desired_goal``.
@@ -199,3 +199,25 @@ class GoalEnvSpec:
                 f"[{self.target_low.tolist()}, {self.target_high.tolist()}]"
             )
         return arr
+
+    def check_target_cov(self, target_cov) -> np.ndarray:
+        """Validate a target covariance ``Xi`` in state space; return it as an exactly symmetric float64 `(D, D)`.
+
+        ``None`` means deterministic targets (zeros). ``Xi`` must be finite, symmetric (to round-off) and
+        positive semi-definite.
+        """
+        D = self.state_dim
+        if target_cov is None:
+            return np.zeros((D, D))
+        try:
+            xi = np.asarray(target_cov, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"target_cov must be a ({D}, {D}) matrix of numbers, got {target_cov!r}") from None
+        if xi.shape != (D, D):
+            raise ValueError(f"target_cov must be a ({D}, {D}) matrix in state space {self.state_names}, "
+                             f"got shape {xi.shape}")
+        if not np.all(np.isfinite(xi)):
+            raise ValueError("target_cov must be finite")
+        if not np.allclose(xi, xi.T) or np.linalg.eigvalsh(0.5 * (xi + xi.T)).min() < -1e-12:
+            raise ValueError("target_cov must be a symmetric positive semi-definite matrix")
+        return 0.5 * (xi + xi.T)

@@ -6,14 +6,12 @@ import warnings
 import numpy as np
 import pytest
 import torch
+from helpers import DT, SPEC, cartpole_transitions
 from linear_operator.utils.errors import NotPSDError
 
 from spmt_rl.data import gp_input_names, transition_dataset
-from spmt_rl.envs.cartpole import SPMTCartPoleEnv
 from spmt_rl.gp import GPModel, robust_cholesky
 from spmt_rl.moments import gp_moments_from_factors
-
-DT = torch.float64
 
 
 def smooth_fn(X):
@@ -144,24 +142,8 @@ def test_sparse_factors_match_gpytorch_dtc_mean():
     np.testing.assert_allclose(pm, mean, rtol=0, atol=1e-8)
 
 
-def cartpole_transitions(n_rollouts, seed):
-    env = SPMTCartPoleEnv()
-    rng = np.random.default_rng(seed)
-    S, A, S1 = [], [], []
-    for k in range(n_rollouts):
-        obs, _ = env.reset(seed=seed * 100 + k)
-        for _ in range(40):
-            a = rng.uniform(-1, 1, size=1)
-            nxt, *_ = env.step(a)
-            S.append(obs["observation"])
-            A.append(a)
-            S1.append(nxt["observation"])
-            obs = nxt
-    return np.array(S), np.array(A), np.array(S1)
-
-
 def test_cartpole_one_step_predictions_are_accurate_and_calibrated():
-    spec = SPMTCartPoleEnv().goal_spec
+    spec = SPEC
     assert gp_input_names(spec) == ("x", "x_dot", "theta_dot", "sin(theta)", "cos(theta)", "force")
     X, Y = transition_dataset(*cartpole_transitions(7, 0), spec)  # 280 transitions: full GP
     Xt, Yt = transition_dataset(*cartpole_transitions(3, 1), spec)

@@ -29,7 +29,7 @@ def _problem(g, d, e, n, batch=(), ls_lo=0.6):
 
 
 def _literal(m, S, f):
-    """MATH.md section 1 written out with explicit inverses and determinants (one input, no batch)."""
+    """The GP moment-matching formulas written out with explicit inverses and determinants (one input, no batch)."""
     X, beta, ls, sv, W = f
     e, d = ls.shape
     eye = torch.eye(d, dtype=F64)

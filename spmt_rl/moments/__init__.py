@@ -1,4 +1,4 @@
-"""Analytic moment matching: Gaussian in, Gaussian out (MATH.md sections 0-6).
+"""Analytic moment matching: Gaussian in, Gaussian out (formulas in ``docs/guide/moments.md``).
 
 Every transform takes a Gaussian ``mean: (..., D)``, ``cov: (..., D, D)`` with any leading batch
 dimensions (broadcast between the two) and returns ``(M, V, C)``: the output mean ``(..., E)``, the

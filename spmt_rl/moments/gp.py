@@ -1,4 +1,4 @@
-"""Exact moment matching of independent SE-ARD GPs at a Gaussian input (MATH.md section 1).
+"""Exact moment matching of independent SE-ARD GPs at a Gaussian input (``docs/guide/moments.md``).
 
 Conventions: ``E`` independent GPs ``f_a`` with kernels ``k_a(x, x') = s_a^2 exp(-1/2 (x - x')^T
 L_a^{-1} (x - x'))``, ``L_a = diag(l_a^2)``, on ``N`` support points ``X``. The input is
@@ -135,7 +135,7 @@ def _check_factor_args(support, beta, lengthscales, signal_var, inv_kernel, d: i
 def gp_moments(mean: Tensor, cov: Tensor, inputs: Tensor, targets: Tensor, lengthscales: Tensor,
                signal_var: Tensor, noise_var: Tensor, *, model_uncertainty: bool = True,
                solved_cross: bool = False, validate: bool = True) -> tuple[Tensor, Tensor, Tensor]:
-    """Exact moment matching of ``E`` independent SE-ARD GPs at ``x ~ N(mean, cov)`` (MATH.md section 1).
+    """Exact moment matching of ``E`` independent SE-ARD GPs at ``x ~ N(mean, cov)`` (``docs/guide/moments.md``).
 
     Args:
         mean: `(..., D)` input mean.

@@ -1,4 +1,4 @@
-"""Joining a transform's output to the Gaussian it was computed from (MATH.md section 0).
+"""Joining a transform's output to the Gaussian it was computed from (``docs/guide/moments.md``).
 
 Design: the *solved* cross-covariance.
     Every transform can return, instead of ``C = cov[x, y]`` (``(..., D, E)``), the solved cross

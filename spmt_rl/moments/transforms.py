@@ -1,5 +1,5 @@
 """The cheap Gaussian transforms: sine squash, sin/cos augmentation, saturating cost, affine map, and the
-state-target joint of the multiple-target policy input (MATH.md sections 2-6).
+state-target joint of the multiple-target policy input (formulas in ``docs/guide/moments.md``).
 
 Each returns ``(M, V, C)`` with ``C = cov[x, y]``, or with ``solved_cross=True`` the solved cross
 ``S^{-1} C``, which every transform computes analytically as the expected Jacobian ``E[dy/dx]^T``
@@ -125,7 +125,7 @@ def _selector(idx: Tensor, d: int, like: Tensor) -> Tensor:
 
 def sin_moments(mean: Tensor, cov: Tensor, idx: Index, scale: float | Tensor = 1.0, *,
                 solved_cross: bool = False, validate: bool = True) -> tuple[Tensor, Tensor, Tensor]:
-    """Moments of ``y_k = scale_k * sin(x[idx_k])`` for ``x ~ N(mean, cov)`` (MATH.md section 2).
+    """Moments of ``y_k = scale_k * sin(x[idx_k])`` for ``x ~ N(mean, cov)`` (``docs/guide/moments.md``).
 
     Args:
         mean: `(..., D)` input mean.
@@ -145,7 +145,7 @@ def sat_moments(mean: Tensor, cov: Tensor, idx: Index, scale: float | Tensor = 1
                 solved_cross: bool = False, validate: bool = True) -> tuple[Tensor, Tensor, Tensor]:
     """Moments of ``y_k = scale_k * (9 sin(x[idx_k]) + sin(3 x[idx_k])) / 8`` for ``x ~ N(mean, cov)``.
 
-    PILCO's default squash ``gSat`` (MATH.md section 2, built from the same identities as
+    PILCO's default squash ``gSat`` (``docs/guide/moments.md``, built from the same identities as
     :func:`sin_moments`): bounded by ``scale`` like the plain sine but flatter near its peaks, so a
     bang-bang control needs a less precise pre-squash value. Arguments and returns as in :func:`sin_moments`.
     """

@@ -1,4 +1,4 @@
-"""The block-stacking experiment's plumbing (paper section 5.2): goals, preset, evaluation outputs."""
+"""The block-stacking test protocol (paper section 5.2): goals, evaluation outputs, the affine policy's reach."""
 
 import json
 
@@ -6,11 +6,10 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import spmt_rl  # noqa: F401
 from spmt_rl.agents.spmt_pilco import SPMTPILCO
-from spmt_rl.arm_experiment import TEST_BLOCKS, TRAIN_BLOCKS, block_goal, block_of, evaluate_arm
-from spmt_rl.cli import PRESETS
 from spmt_rl.envs.lynx_kinematics import BLOCK_SIZE
+from spmt_rl.experiments.arm import affine_extrapolation, block_of, evaluate_arm
+from spmt_rl.experiments.presets import TEST_BLOCKS, TRAIN_BLOCKS, block_goal
 
 
 @pytest.fixture(scope="module")
@@ -29,22 +28,12 @@ def test_block_goals_are_the_environments_goals(env):
         block_goal(1)
 
 
-def test_arm_preset_is_the_papers_setting():
-    p = PRESETS["arm-stack"]
-    assert p.env_id == "SPMTLynxArm-v0" and p.policy == "affine" and p.trials == 16 and p.horizon == 10
-    assert [round(t[2] / BLOCK_SIZE - 0.5) + 1 for t in p.training_targets] == list(TRAIN_BLOCKS)
-    np.testing.assert_allclose(p.target_cov_diag, [BLOCK_SIZE**2 / 4] * 3)
-    for j in TEST_BLOCKS:  # the per-block baseline
-        b = PRESETS[f"arm-block{j}"]
-        assert b.training_targets == (block_goal(j),) and b.trials == 10
-
-
 def test_evaluate_arm_writes_results_and_figures(env, tmp_path):
     """An untrained agent (affine, theta = 0: the arm holds its home configuration) evaluated with 2
     rollouts per block: distances are the true geometry, per block and step, and files are written."""
     agent = SPMTPILCO(env, [block_goal(j) for j in TRAIN_BLOCKS], np.eye(3) * BLOCK_SIZE**2 / 4, policy="affine",
                       horizon=10, seed=0, progress=False)
-    res = evaluate_arm(tmp_path, rollouts=2, agent=agent, env=env)
+    res = evaluate_arm(tmp_path, agent, env, preset=None, rollouts=2, seed=12345)
     assert set(res["blocks"]) == {f"block{j}" for j in TEST_BLOCKS}
     for j in TEST_BLOCKS:
         r = res["blocks"][f"block{j}"]
@@ -63,16 +52,14 @@ def test_evaluate_arm_writes_results_and_figures(env, tmp_path):
 def test_single_target_run_is_evaluated_on_its_own_block(env, tmp_path):
     """The per-block baseline: a controller trained for one block is tested on that block only."""
     agent = SPMTPILCO(env, [block_goal(3)], None, policy="affine", horizon=10, seed=0, progress=False)
-    res = evaluate_arm(tmp_path, rollouts=1, agent=agent, env=env)
+    res = evaluate_arm(tmp_path, agent, env, preset=None, rollouts=1, seed=12345)
     assert list(res["blocks"]) == ["block3"] and res["blocks"]["block3"]["trained"]
 
 
 def test_affine_policy_class_cannot_reach_block_6_from_blocks_2_4_5():
     """Every exact fit of the affine policy's fixed-point command to blocks 2, 4, 5 misses block 6 by more
-    than 2 cm with ideal servos (the README's issue-8 analysis), and the simulator agrees with the
-    kinematics the analysis uses: that command puts the block where FK says."""
-    from spmt_rl.arm_experiment import affine_extrapolation
-
+    than 2 cm with ideal servos (docs/results/arm.md), and the simulator agrees with the kinematics the
+    analysis uses: that command puts the block where FK says."""
     errors, params = affine_extrapolation(starts=40, seed=1)
     assert len(errors) >= 3
     assert np.abs(errors[:, [0, 2, 3]]).max() < 1e-4  # blocks 2, 4, 5: exact

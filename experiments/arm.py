@@ -1,0 +1,163 @@
+"""The block-stacking test protocol of paper section 5.2 (Figure 6) on ``SPMTLynxArm-v0``.
+
+Block ``j`` (2..6) is stacked on a tower of ``j - 1`` blocks; its goal is ``b`` above the tower's top,
+``(tower_x, tower_y, (j - 1/2) b)`` (:func:`~spmt_rl.experiments.presets.block_goal`). Training uses
+blocks 2, 4 and 5 only; the test rolls the learned policy out 10 times for every block 2..6 (3 is
+interpolation, 6 extrapolation) and reports
+
+* the distance of the block to its goal after every control step (mean and 95 % standard error),
+  both as the camera-based tracker sees it and from the simulator's ground truth;
+* the final distance (at 5 s, just before the release);
+* the successful stacks: after the release the block rests on the intact tower, within ``b / 2`` of
+  its axis and ``b / 4`` of the goal height (``info["stacked"]`` of the environment).
+
+:func:`evaluate_arm` writes ``results.json``, ``figures/distance.png`` and
+``figures/true_distance.png`` (the Figure 6 analog), and the same figures to TensorBoard
+(``eval/distance``, ``eval/true_distance``).
+
+:func:`affine_extrapolation` measures what any policy of the paper's class can reach at the test
+blocks: with ideal servos the held block comes to rest at ``FK(u)``, and at a fixed point ``x = tau``
+the affine policy commands ``u = sin(A1 tau + b)``, a sine of an affine function of the goal height. It
+fits that family exactly to the training blocks (many starts; every exact fit is one policy that an
+ideal learner could end with) and reports the resulting errors at every block.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from spmt_rl.envs import lynx_kinematics as kin
+from spmt_rl.rollout import rollout
+
+from .cartpole import agent_policy
+from .presets import TEST_BLOCKS, TOWER_XY, TRAIN_BLOCKS, block_goal
+from .results import run_summary, se95, write_results
+
+__all__ = ["affine_extrapolation", "block_of", "distance_figure", "evaluate_arm"]
+
+log = logging.getLogger(__name__)
+
+
+def affine_extrapolation(train_blocks=TRAIN_BLOCKS, test_blocks=TEST_BLOCKS, tower_xy=TOWER_XY,
+                         starts: int = 100, seed: int = 0, tol: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
+    """Errors at ``test_blocks`` of every exact fit of ``u = sin(a z + c)`` (the affine policy's command at
+    its fixed point ``x = tau``, ``z`` the goal height) to the goals of ``train_blocks``, with ideal servos.
+
+    Needs scipy (``least_squares``; in the ``dev`` extra).
+
+    Args:
+        train_blocks, test_blocks: block numbers (>= 2).
+        tower_xy: the tower's position (m).
+        starts: random starts of the fit (slopes ``N(0, 5)``, pre-squash offsets ``U(-1.2, 1.2)``).
+        seed: seed of those starts.
+        tol: a fit counts as exact when every training goal is met within ``tol`` m.
+
+    Returns:
+        ``errors``: `(n_fits, len(test_blocks))` distances (m) of ``FK(u)`` from the test goals, one row per
+        exact fit; ``params``: `(n_fits, 8)` the fits' ``(a, c)`` (the command is ``sin(a z + c)``).
+    """
+    from scipy.optimize import least_squares
+
+    goals = {j: np.array(block_goal(j, tower_xy)) for j in set(train_blocks) | set(test_blocks)}
+
+    def command(p, z):
+        return np.sin(p[:4] * z + p[4:])
+
+    def rest(p, j):
+        return kin.forward_kinematics(kin.action_to_angles(command(p, goals[j][2])))
+
+    def residual(p):
+        return np.concatenate([rest(p, j) - goals[j] for j in train_blocks])
+
+    rng = np.random.default_rng(seed)
+    base = np.arcsin(np.clip(kin.angles_to_action(np.array([np.arctan2(tower_xy[1], tower_xy[0]), 0, 0, 0]))[0], -1, 1))
+    fits, params = [], []
+    for _ in range(starts):
+        p0 = np.concatenate([rng.normal(0.0, 5.0, 4), rng.uniform(-1.2, 1.2, 4)])
+        p0[0], p0[4] = 0.0, base  # the base angle does not change with the height
+        sol = least_squares(residual, p0)
+        if np.abs(sol.fun).max() < tol:
+            fits.append([np.linalg.norm(rest(sol.x, j) - goals[j]) for j in test_blocks])
+            params.append(sol.x)
+    return np.array(fits).reshape(-1, len(test_blocks)), np.array(params).reshape(-1, 8)
+
+
+def distance_figure(t: np.ndarray, per_block: dict[str, dict], key: str, title: str):
+    """Mean distance (with 95 % standard-error bands) against time, one line per block."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.5, 3.8), dpi=100)
+    ax = fig.subplots()
+    for name, r in per_block.items():
+        m, se = np.asarray(r[f"{key}_mean"]), np.asarray(r[f"{key}_se95"])
+        style = "-" if r["trained"] else "--"
+        ax.plot(t, m, style, marker="o", ms=3, label=f"{name}{'' if r['trained'] else ' (unseen)'}")
+        ax.fill_between(t, m - se, m + se, alpha=0.2)
+    ax.set(xlabel="time [s]", ylabel="distance to target [m]", title=title, ylim=(0, None))
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def block_of(goal) -> int:
+    """The block whose goal is ``goal`` `(3,)` (inverse of :func:`~spmt_rl.experiments.presets.block_goal`)."""
+    return int(round(float(np.asarray(goal).reshape(-1)[2]) / kin.BLOCK_SIZE + 0.5))
+
+
+def evaluate_arm(run_dir: Path, agent, env, preset: str | None, rollouts: int, seed: int,
+                 blocks: Sequence[int] | None = None) -> dict:
+    """Test an arm run's policy (see the module docstring); write and return ``results.json``'s contents.
+
+    Args:
+        run_dir: the run directory.
+        agent: the trained agent.
+        env: an ``SPMTLynxArm-v0`` env (made with the run's ``env_kwargs``).
+        preset: the preset's name, for ``results.json``.
+        rollouts: rollouts per block.
+        seed: seed of the rollouts' reset seeds.
+        blocks: the blocks to test; default 2..6, or for a single-target run (the per-block baseline)
+            its own block only.
+    """
+    run_dir = Path(run_dir)
+    trained = {tuple(np.round(t, 6)) for t in agent.training_targets}
+    if blocks is None:
+        blocks = TEST_BLOCKS if len(trained) > 1 else (block_of(agent.training_targets[0]),)
+    rng = np.random.default_rng(seed)
+    H = agent.config.horizon
+    policy = agent_policy(agent)
+    per_block = {}
+    for block in blocks:
+        goal = np.array(block_goal(block))
+        eps = [rollout(env, policy, goal, H, seed=int(rng.integers(2**31 - 1)), info_keys=("distance", "true_distance"))
+               for _ in range(rollouts)]  # fmt: skip
+        dist = np.concatenate([e.info["distance"] for e in eps])  # (R, H + 1)
+        true_dist = np.concatenate([e.info["true_distance"] for e in eps])
+        per_block[f"block{block}"] = r = {
+            "goal": goal.tolist(),
+            "trained": tuple(np.round(goal, 6)) in trained,
+            "distance_mean": dist.mean(0).tolist(),
+            "distance_se95": se95(dist).tolist(),
+            "true_distance_mean": true_dist.mean(0).tolist(),
+            "true_distance_se95": se95(true_dist).tolist(),
+            "final_distance": float(dist[:, -1].mean()),
+            "final_true_distance": float(true_dist[:, -1].mean()),
+            "stacked": int(sum(bool(e.final_info.get("stacked", False)) for e in eps)),
+            "tower_intact": int(sum(bool(e.final_info.get("tower_intact", True)) for e in eps)),
+            "rollouts": len(eps),
+        }
+        log.info("block %d: final distance %.4f m (true %.4f m), stacked %d/%d", block, r["final_distance"],
+                 r["final_true_distance"], r["stacked"], r["rollouts"])
+    t = agent.spec.dt * np.arange(len(next(iter(per_block.values()))["distance_mean"]))
+    results = run_summary(run_dir, [agent], preset)
+    results.update({"rollouts_per_block": rollouts, "eval_seed": seed, "time": t.tolist(), "blocks": per_block})
+    artifacts = [
+        (key, f"eval/{key}", distance_figure(t, per_block, key,
+                                             f"SPMT-PILCO block stacking ({label}, {rollouts} rollouts)"))
+        for key, label in (("distance", "tracked"), ("true_distance", "ground truth"))
+    ]  # fmt: skip
+    write_results(run_dir, results, artifacts, step=len(agent.rollouts))
+    return results

@@ -1,0 +1,122 @@
+"""``spmt-rl``: train a preset, evaluate a run, report runs beside the paper.
+
+    spmt-rl train --preset cartpole-exp1 [--trials N] [--seed S] [--run-dir DIR]
+    spmt-rl evaluate RUN_DIR [--rollouts N] [--generalisation]
+    spmt-rl report RUN_DIR... [--figure PNG]
+
+This module only parses arguments; the work is done by :mod:`spmt_rl.experiments.runs` and the
+protocols. ``train`` on an existing run directory resumes it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from .presets import PRESETS
+from .runs import EVAL_ROLLOUTS
+
+__all__ = ["main", "report"]
+
+log = logging.getLogger("spmt_rl")
+
+
+def report(run_dirs: list[Path], figure: Path | None = None) -> str:
+    """The table of several runs' ``results.json`` beside the paper's numbers; with ``figure``, also the
+    seed-averaged cost curves of every experiment in one plot saved there (PNG)."""
+    from .figures import comparison_figure
+    from .report import aggregate_seeds, report_table
+
+    rows = []
+    for d in run_dirs:
+        f = Path(d) / "results.json"
+        if not f.exists():
+            raise FileNotFoundError(f"{f} not found: run `spmt-rl evaluate {d} --generalisation` first")
+        rows.append(json.loads(f.read_text()))
+    if figure is not None:
+        figure.parent.mkdir(parents=True, exist_ok=True)
+        comparison_figure(aggregate_seeds(rows)).savefig(figure)
+        log.info("figure: %s", figure)
+    return report_table(rows)
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+    return value
+
+
+def _non_negative(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {value}")
+    return value
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="spmt-rl", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    presets = "\n".join(f"  {k:<26} {p.description}" for k, p in PRESETS.items())
+    t = sub.add_parser("train", help="train (or resume) a preset", epilog=f"presets:\n{presets}",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    t.add_argument("--preset", required=True, choices=sorted(PRESETS), metavar="PRESET")
+    t.add_argument("--trials", type=_positive, default=None, help="total trials (default: the preset's)")
+    t.add_argument("--seed", type=_non_negative, default=0)
+    t.add_argument("--run-dir", type=Path, default=None, help="default: runs/<preset>-seed<S>")
+    t.add_argument("--no-progress", action="store_true")
+    t.add_argument("--threads", type=_positive, default=None, help="torch threads (default: torch's choice)")
+    t.add_argument("--policy-iters", type=_positive, default=None, help="L-BFGS iterations per policy search")
+    t.add_argument("--policy-restarts", type=_non_negative, default=None,
+                   help="further searches per trial from perturbed best parameters (new runs only)")
+    t.add_argument("--squash", choices=("sin", "sat"), default=None,
+                   help="the policy's squash: sin (default) or PILCO's gSat (new runs only)")
+    e = sub.add_parser("evaluate", help="evaluate a run by its experiment's protocol")
+    e.add_argument("run_dir", type=Path)
+    e.add_argument("--rollouts", type=_positive, default=EVAL_ROLLOUTS,
+                   help=f"rollouts per training target, arm: per block (default {EVAL_ROLLOUTS})")
+    e.add_argument("--generalisation", action="store_true",
+                   help="cart-pole: also the paper's protocol (100 rollouts at -1.5, -1.4, ..., 1.5 m), figures")
+    r = sub.add_parser("report", help="cart-pole runs' results beside the paper's numbers")
+    r.add_argument("run_dirs", type=Path, nargs="+")
+    r.add_argument("--figure", type=Path, default=None,
+                   help="also save the experiments' seed-averaged cost curves in one plot (PNG)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    if args.command == "train":
+        from .runs import train
+
+        if args.threads:
+            import torch
+
+            torch.set_num_threads(args.threads)
+        run_dir = args.run_dir or Path("runs") / f"{args.preset}-seed{args.seed}"
+        names = {"policy_iters": args.policy_iters, "policy_restarts": args.policy_restarts, "squash": args.squash}
+        overrides = {k: v for k, v in names.items() if v is not None}
+        agent = train(args.preset, run_dir, args.trials, args.seed, progress=not args.no_progress, **overrides)
+        log.info("done: %d trials, last cost sum %.3f", len(agent.history), agent.history[-1]["cost_sum"])
+        log.info("logs and checkpoint in %s (tensorboard --logdir %s)", run_dir, run_dir)
+    elif args.command == "report":
+        sys.stdout.write(report(args.run_dirs, args.figure) + "\n")
+    else:
+        from .runs import evaluate
+
+        out = evaluate(args.run_dir, args.rollouts, generalisation=args.generalisation)
+        for tau, r in out.get("targets", {}).items():
+            log.info(
+                "target %s: mean cost per step %.4f ± %s (95%%), last 2 s %.4f, swing-up %.1f s (median)",
+                tau, r["mean_cost_per_step"], "n/a" if r["stderr95"] is None else f"{r['stderr95']:.4f}",
+                r["mean_cost_per_step_last_2s"], r["swing_up_s"],
+            )  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

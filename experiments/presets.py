@@ -1,0 +1,119 @@
+"""Named experiment configurations: an env, an agent configuration and a trial budget.
+
+Every preset is a :class:`Preset`; its agent settings are a full
+:class:`~spmt_rl.agents.AgentConfig`, whose defaults are the agent's own (a field not set here has
+the agent's default; ``horizon=None`` is the env's time limit). Paper section 5.1 (cart-pole) and
+5.2 (block stacking) unless stated.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from spmt_rl.agents import AgentConfig
+from spmt_rl.envs.lynx_kinematics import BLOCK_SIZE
+
+__all__ = ["PRESETS", "TEST_BLOCKS", "TOWER_XY", "TRAIN_BLOCKS", "Preset", "block_goal", "make_env"]
+
+TRAIN_BLOCKS = (2, 4, 5)  #: the blocks the arm trains on (paper section 5.2)
+TEST_BLOCKS = (2, 3, 4, 5, 6)  #: the blocks it is tested on (3 interpolates, 6 extrapolates)
+TOWER_XY = (0.15, -0.06)  #: the tower's position on the table (m), as in ``SPMTLynxArm-v0``
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A named experiment.
+
+    Attributes:
+        env_id: the Gymnasium id.
+        agent: the agent's configuration (its ``seed`` is replaced by the run's seed).
+        trials: the trial budget (random rollouts included); per controller when ``independent``.
+        independent: train one single-target agent per training target (the paper's Experiment 3) and
+            test with the controller of the nearest training target. Controller ``i`` of a run with
+            seed ``s`` uses seed ``s * n + i`` (``n`` training targets), so runs never share seeds.
+        env_kwargs: keyword arguments of ``gym.make`` (training and evaluation).
+        description: one line for ``spmt-rl train --help``.
+    """
+
+    env_id: str
+    agent: AgentConfig
+    trials: int
+    independent: bool = False
+    env_kwargs: dict = field(default_factory=dict)
+    description: str = ""
+
+
+def block_goal(block: int, tower_xy=TOWER_XY, b: float = BLOCK_SIZE) -> tuple[float, float, float]:
+    """The goal of block ``block`` (>= 2): ``b`` above a tower of ``block - 1`` blocks, ``(x, y, z)`` in m."""
+    if block < 2:
+        raise ValueError(f"block must be >= 2 (block 1 is the tower's base), got {block}")
+    return (float(tower_xy[0]), float(tower_xy[1]), (block - 0.5) * b)
+
+
+def _xi(*diag: float) -> list[list[float]]:
+    return np.diag(diag).tolist()
+
+
+_FIVE = [[-1.0], [-0.5], [0.0], [0.5], [1.0]]
+# 150 L-BFGS iterations per policy search, as PILCO's cart-pole; one restart per search (see docs/history.md)
+_CARTPOLE_SEARCH = dict(policy_iters=150, policy_restarts=1)
+_ARM = dict(policy="affine", policy_iters=150)
+
+PRESETS: dict[str, Preset] = {
+    "cartpole-single": Preset(
+        "SPMTCartPole-v0", AgentConfig([[0.0]], _xi(0, 0, 0, 0), **_CARTPOLE_SEARCH), trials=15,
+        description="one target (tau = 0), 15 trials",
+    ),
+    "cartpole-exp1": Preset(
+        "SPMTCartPole-v0", AgentConfig(_FIVE, _xi(0.1**2, 0, 0, 0), **_CARTPOLE_SEARCH), trials=20,
+        description="Experiment 1: five targets, Xi = diag(0.1^2, 0, 0, 0), 20 trials",
+    ),
+    "cartpole-exp2": Preset(
+        "SPMTCartPole-v0", AgentConfig(_FIVE, _xi(0, 0, 0, 0), **_CARTPOLE_SEARCH), trials=20,
+        description="Experiment 2: five targets, Xi = 0, 20 trials",
+    ),
+    "cartpole-exp3": Preset(
+        "SPMTCartPole-v0", AgentConfig(_FIVE, _xi(0, 0, 0, 0), **_CARTPOLE_SEARCH), trials=10, independent=True,
+        description="Experiment 3: five independent single-target controllers, 10 trials each",
+    ),
+    "arm-stack": Preset(
+        "SPMTLynxArm-v0",
+        AgentConfig([list(block_goal(j)) for j in TRAIN_BLOCKS], _xi(*(BLOCK_SIZE**2 / 4,) * 3), **_ARM),
+        trials=16, description="block stacking: blocks 2, 4, 5, Xi = b^2/4 I, affine policy, 16 trials",
+    ),
+    "arm-stack-narrow": Preset(
+        "SPMTLynxArm-v0",
+        AgentConfig([list(block_goal(j)) for j in TRAIN_BLOCKS], _xi(*(BLOCK_SIZE**2 / 4,) * 3), **_ARM),
+        trials=16, env_kwargs={"cost_width": BLOCK_SIZE},
+        description="arm-stack with a cost width of b instead of 2 b",
+    ),
+    **{
+        f"arm-block{j}": Preset(
+            "SPMTLynxArm-v0", AgentConfig([list(block_goal(j))], _xi(0, 0, 0), **_ARM), trials=10,
+            description=f"per-block baseline: one affine controller for block {j}, 10 trials",
+        )
+        for j in TEST_BLOCKS
+    },
+    "cartpole-tiny": Preset(
+        "SPMTCartPole-v0",
+        AgentConfig([[-0.5], [0.5]], _xi(0, 0, 0, 0), horizon=10, num_basis=10, policy_iters=5, gp_iters=30),
+        trials=3, description="a seconds-long smoke test",
+    ),
+    "cartpole-tiny-independent": Preset(
+        "SPMTCartPole-v0",
+        AgentConfig([[-0.5], [0.5]], _xi(0, 0, 0, 0), horizon=10, num_basis=10, policy_iters=5, gp_iters=30),
+        trials=2, independent=True, description="a seconds-long smoke test of independent controllers",
+    ),
+}
+
+
+def make_env(env_id: str, **kwargs):
+    """``gym.make(env_id, **kwargs)`` with the spmt-rl environments registered."""
+    import gymnasium as gym
+
+    from spmt_rl.registration import register_envs
+
+    register_envs()
+    return gym.make(env_id, **kwargs)

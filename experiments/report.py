@@ -1,0 +1,167 @@
+"""The cart-pole results beside the paper's numbers: one row per run, and runs pooled over seeds.
+
+Runs are grouped into experiments by their preset and every agent setting off the defaults (seeds
+excluded), so runs of one preset made with different settings are different experiments.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import MISSING, fields
+from typing import Any
+
+import numpy as np
+
+from spmt_rl.agents import AgentConfig
+
+__all__ = ["PAPER", "POOLED", "aggregate_seeds", "report_table"]
+
+#: Expected and incurred cost per step at ``tau = -0.5`` m from the captions of Figure 4 of the paper.
+PAPER = {"exp1": (0.2399, 0.2380), "exp2": (0.2337, 0.2305), "exp3": (0.1598, 0.1419)}
+
+
+def _paper_key(name: str) -> str | None:
+    n = name.lower()
+    n = n[len("cartpole-") :] if n.startswith("cartpole-") else n
+    return next((k for k in PAPER if n.startswith(k)), None)
+
+
+#: The scalar results of one run that :func:`aggregate_seeds` pools over seeds.
+POOLED = ("expected_at_-0.5", "incurred_at_-0.5", "mean_cost_covered", "mean_cost_between", "max_cost_covered")
+
+
+#: Agent settings that name an experiment rather than vary within one (left out of its label).
+_SETTINGS_OF_THE_PRESET = ("training_targets", "target_cov", "seed", "horizon", "policy", "extra")
+
+
+def _group_key(row: dict[str, Any]) -> str:
+    """The experiment a run belongs to: its preset plus every agent setting off the defaults (seed excluded).
+
+    Runs of one preset made with different settings (e.g. ``--policy-restarts``) are different experiments.
+    """
+    name = str(row.get("preset") or row.get("name", ""))
+    config = row.get("config") or {}
+    defaults = {f.name: f.default for f in fields(AgentConfig) if f.default is not MISSING}
+    off = {k: v for k, v in config.items() if k not in _SETTINGS_OF_THE_PRESET and defaults.get(k, None) != v}
+    return name + "".join(f" {k}={v}" for k, v in sorted(off.items()))
+
+
+def aggregate_seeds(rows: Sequence[dict[str, Any]], covered: float = 1.2) -> list[dict[str, Any]]:
+    """Pool runs of the same experiment (same preset and agent settings, different seeds).
+
+    Args:
+        rows: ``results.json`` dicts (as written by ``spmt-rl evaluate --generalisation``): ``preset``,
+            ``config`` (the agent's settings; runs whose settings differ are different experiments),
+            ``seed``, the floats of :data:`POOLED` and optionally ``generalisation`` with ``targets``
+            `(T,)` and ``mean_cost_per_step`` `(T,)`.
+        covered: half-width of the test-target range the paper's claim is about (``|tau| <= covered``).
+
+    Returns:
+        One dict per experiment, in first-seen order: ``group``, ``seeds``, ``n``; for each key of
+        :data:`POOLED` the ``mean``, ``min`` and ``max`` over seeds (``{key}_mean`` ...; None where a run
+        lacks it); and, where every run has the same test targets, ``targets`` `(T,)`, ``seed_curves``
+        `(n, T)` (each seed's mean cost per step per test target), ``seed_mean_curve`` `(T,)` (their
+        average over seeds), ``training_targets`` (of the first run) and ``max_seed_mean_covered`` (its
+        maximum over ``|tau| <= covered``: the number the paper's "<= 0.3 at every covered target" is about).
+
+    Raises:
+        ValueError: two runs of one experiment share a seed (a run given twice).
+    """
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault(_group_key(r), []).append(r)
+    out = []
+    for key, runs in groups.items():
+        seeds = [r.get("seed") for r in runs]
+        if len(set(seeds)) != len(seeds):
+            raise ValueError(f"experiment {key!r} lists seed(s) more than once: {seeds}")
+        agg: dict[str, Any] = {"group": key, "seeds": seeds, "n": len(runs),
+                               "training_targets": runs[0].get("training_targets")}
+        for k in POOLED:
+            vals = [r.get(k) for r in runs]
+            ok = all(v is not None for v in vals)
+            a = np.asarray(vals, dtype=np.float64) if ok else None
+            agg[f"{k}_mean"] = float(a.mean()) if ok else None
+            agg[f"{k}_min"] = float(a.min()) if ok else None
+            agg[f"{k}_max"] = float(a.max()) if ok else None
+        gens = [r.get("generalisation") for r in runs]
+        if all(g is not None for g in gens):
+            tts = [np.asarray(g["targets"], dtype=np.float64) for g in gens]
+            if all(t.shape == tts[0].shape and np.allclose(t, tts[0]) for t in tts):
+                curves = np.asarray([g["mean_cost_per_step"] for g in gens], dtype=np.float64)  # (n, T)
+                curve = curves.mean(0)
+                inside = np.abs(tts[0]) <= covered + 1e-9
+                agg["targets"] = tts[0].tolist()
+                agg["seed_curves"] = curves.tolist()
+                agg["seed_mean_curve"] = curve.tolist()
+                agg["max_seed_mean_covered"] = float(curve[inside].max()) if inside.any() else None
+        out.append(agg)
+    return out
+
+
+def report_table(rows: Sequence[dict[str, Any]]) -> str:
+    """A plain-text table of the results, with the paper's Figure 4 numbers (:data:`PAPER`) beside them.
+
+    Args:
+        rows: dicts with ``name`` and the floats ``expected_at_-0.5``, ``incurred_at_-0.5``,
+            ``mean_cost_covered`` and ``mean_cost_between`` (missing or None: ``-``). A row whose
+            ``preset`` (else ``name``) starts with ``exp1``/``exp2``/``exp3`` (optionally after
+            ``cartpole-``) gets the paper's values.
+
+    Returns:
+        The table, one line per row under a header; then, where rows carry a ``seed``, a second table
+        with one line per experiment pooled over its seeds (:func:`aggregate_seeds`): mean and
+        ``[min, max]`` over seeds, and the worst covered test target of the seed-averaged curve.
+    """
+
+    def fmt(x) -> str:
+        return "-" if x is None else f"{float(x):.4f}"
+
+    header = ("name", "expected@-0.5", "paper", "incurred@-0.5", "paper", "covered", "between")
+    lines = []
+    for r in rows:
+        key = _paper_key(str(r.get("preset") or r.get("name", "")))
+        pe, pi = PAPER[key] if key else (None, None)
+        lines.append((
+            str(r.get("name", "")), fmt(r.get("expected_at_-0.5")), fmt(pe), fmt(r.get("incurred_at_-0.5")),
+            fmt(pi), fmt(r.get("mean_cost_covered")), fmt(r.get("mean_cost_between")),
+        ))  # fmt: skip
+    out = [_text_table(header, lines)]
+    out.append("paper: Deisenroth & Fox, Fig. 4 captions (expected / incurred cost per step at tau = -0.5 m)")
+    seeded = [r for r in rows if r.get("seed") is not None]
+    if seeded:
+        out += ["", _pooled_table(aggregate_seeds(seeded))]
+    return "\n".join(out)
+
+
+def _text_table(header: Sequence[str], lines: Sequence[Sequence[str]]) -> str:
+    """Columns under a header and a rule: the first left-aligned, the others right-aligned."""
+    widths = [max(len(h), *(len(line[j]) for line in lines)) if lines else len(h) for j, h in enumerate(header)]
+
+    def join(cells) -> str:
+        return "  ".join(
+            c.ljust(w) if j == 0 else c.rjust(w) for j, (c, w) in enumerate(zip(cells, widths, strict=True))
+        )
+
+    return "\n".join([join(header), join(["-" * w for w in widths])] + [join(line) for line in lines])
+
+
+def _pooled_table(groups: Sequence[dict[str, Any]]) -> str:
+    def span(g, k) -> str:
+        if g[f"{k}_mean"] is None:
+            return "-"
+        return f"{g[f'{k}_mean']:.4f} [{g[f'{k}_min']:.4f}, {g[f'{k}_max']:.4f}]"
+
+    header = ("experiment", "seeds", "covered", "worst covered target", "between", "incurred@-0.5")
+    lines = [
+        (g["group"], ",".join(str(s) for s in g["seeds"]), span(g, "mean_cost_covered"),
+         "-" if g.get("max_seed_mean_covered") is None else f"{g['max_seed_mean_covered']:.4f}",
+         span(g, "mean_cost_between"), span(g, "incurred_at_-0.5"))
+        for g in groups
+    ]  # fmt: skip
+    out = [_text_table(header, lines)]
+    out.append(
+        "pooled over seeds: mean [min, max]; worst covered target: the largest cost per step over "
+        "|tau| <= 1.2 m of the seed-averaged curve (the paper's claim: <= 0.3)"
+    )
+    return "\n".join(out)

@@ -1,0 +1,89 @@
+"""The one writer of a run's test results: ``results.json``, ``figures/`` and TensorBoard ``eval/...``.
+
+Every protocol (cart-pole, arm) hands over its own numbers; the writer adds what every run shares
+(:func:`run_summary`) and stores the figures as PNG files and in the run's TensorBoard log.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["Artifact", "run_summary", "se95", "write_results"]
+
+#: ``(file stem, TensorBoard tag, matplotlib Figure or (H, W, 3) uint8 RGB image)``
+Artifact = tuple[str, str, Any]
+
+
+def se95(x, axis: int = 0) -> np.ndarray:
+    """95 % standard error of the mean along ``axis``: ``1.96 sd / sqrt(n)`` (zeros when ``n < 2``)."""
+    x = np.asarray(x, dtype=np.float64)
+    n = x.shape[axis]
+    if n < 2:
+        return np.zeros(np.delete(x.shape, axis))
+    return 1.96 * x.std(axis, ddof=1) / np.sqrt(n)
+
+
+def run_summary(run_dir: Path, agents: Sequence, preset: str | None) -> dict[str, Any]:
+    """What every run's ``results.json`` starts with.
+
+    Args:
+        run_dir: the run directory (its name names the run).
+        agents: the run's agents (one, or one per training target for independent controllers).
+        preset: the preset's name (None for a run not made from a preset).
+
+    Returns:
+        ``name``, ``preset``, ``seed`` (the run's), ``config`` (the first agent's settings without the
+        seed and targets), ``trials`` and ``experience_s`` (summed over agents), ``training_targets``
+        `(n, T)`, ``target_cov`` and ``wall_time_s`` (model fit, policy search, rollouts).
+    """
+    agent = agents[0]
+    hist = [h for a in agents for h in a.history]
+    return {
+        "name": Path(run_dir).name,
+        "preset": preset,
+        "seed": agent.config.seed,
+        "config": {k: v for k, v in asdict(agent.config).items() if k not in ("seed", "training_targets", "extra")},
+        "trials": sum(len(a.rollouts) for a in agents),
+        "experience_s": float(sum(len(r["states"]) for a in agents for r in a.rollouts) * agent.spec.dt),
+        "training_targets": np.concatenate([a.training_targets for a in agents]).tolist(),
+        "target_cov": agent.config.target_cov,
+        "wall_time_s": {k: float(sum(h.get(f"{k}_s", 0.0) for h in hist))
+                        for k in ("model_fit", "policy_search", "rollout")},
+    }  # fmt: skip
+
+
+def write_results(run_dir: Path, results: dict[str, Any], artifacts: Sequence[Artifact] = (), step: int = 0) -> Path:
+    """Write ``results.json``, each artifact to ``figures/<stem>.png`` and to TensorBoard as ``<tag>``.
+
+    Args:
+        run_dir: the run directory.
+        results: JSON-serialisable results.
+        artifacts: figures and images, see :data:`Artifact`.
+        step: the TensorBoard step (the run's trial count).
+
+    Returns:
+        The path of ``results.json``.
+    """
+    import cv2
+    from torch.utils.tensorboard import SummaryWriter
+
+    run_dir = Path(run_dir)
+    figs = run_dir / "figures"
+    figs.mkdir(parents=True, exist_ok=True)
+    with SummaryWriter(str(run_dir)) as w:
+        for stem, tag, obj in artifacts:
+            if isinstance(obj, np.ndarray):
+                cv2.imwrite(str(figs / f"{stem}.png"), cv2.cvtColor(obj, cv2.COLOR_RGB2BGR))
+                w.add_image(tag, obj, step, dataformats="HWC")
+            else:
+                obj.savefig(figs / f"{stem}.png")
+                w.add_figure(tag, obj, step)
+    path = run_dir / "results.json"
+    path.write_text(json.dumps(results, indent=2))
+    return path

@@ -1,0 +1,82 @@
+"""Checkpoints: a save/load round trip, an interrupted ``learn`` that resumes exactly, corrupt files."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from spmt_rl.agents.checkpoint import CHECKPOINT_FORMAT, agent_state, read_checkpoint
+from spmt_rl.agents.spmt_pilco import SPMTPILCO, AgentConfig
+
+
+def test_save_load_round_trip_gives_identical_predictions(learned, tmp_path):
+    agent, _ = learned
+    agent.save(tmp_path / "agent.pt")
+    env = gym.make("SPMTCartPole-v0")
+    loaded = SPMTPILCO.load(tmp_path / "agent.pt", env, progress=False)
+    obs, _ = env.reset(seed=3, options={"target": 0.3})
+    np.testing.assert_array_equal(agent.predict(obs)[0], loaded.predict(obs)[0])
+    a, b = agent.predict_trajectory([0.3, -1.0]), loaded.predict_trajectory([0.3, -1.0])
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+    assert loaded.config == agent.config and loaded.history == agent.history
+
+
+def test_checkpoint_holds_plain_data_of_its_format(learned, tmp_path):
+    """The file loads with ``weights_only=True`` and carries the format, the config and every rollout."""
+    agent, _ = learned
+    agent.save(tmp_path / "agent.pt")
+    raw = torch.load(tmp_path / "agent.pt", weights_only=True)
+    assert raw["format"] == CHECKPOINT_FORMAT == agent_state(agent)["format"]
+    assert raw["spec_state_names"] == ["x", "x_dot", "theta_dot", "theta"]
+    assert len(raw["rollouts"]) == 3 and raw["config"]["horizon"] == 8
+    state = read_checkpoint(tmp_path / "agent.pt", AgentConfig)
+    assert state["config"] == agent.config
+    assert not (tmp_path / "agent.pt.tmp").exists()  # written atomically: the temporary file is renamed
+
+
+def test_checkpoint_keeps_the_squash(tmp_path):
+    env = gym.make("SPMTCartPole-v0")
+    agent = SPMTPILCO(env, [0.0], policy="affine", horizon=5, squash="sat", progress=False)
+    agent.save(tmp_path / "a.pt")
+    assert SPMTPILCO.load(tmp_path / "a.pt", env).policy.squash == "sat"
+
+
+def test_interrupted_learn_resumes_exactly(small_agent, tmp_path):
+    full = small_agent(tmp_path / "full").learn(n_trials=3)
+    stop_after = lambda agent, event, info: not (event == "rollout" and info["trial"] == 1)  # noqa: E731
+    small_agent(tmp_path / "cut").learn(n_trials=3, callback=stop_after)
+    resumed = SPMTPILCO.load(tmp_path / "cut" / "checkpoint.pt", gym.make("SPMTCartPole-v0"),
+                             log_dir=tmp_path / "cut", progress=False)  # fmt: skip
+    assert len(resumed.rollouts) == 2
+    resumed.learn(n_trials=3)
+    for r1, r2 in zip(full.rollouts, resumed.rollouts, strict=True):
+        for k in r1:
+            np.testing.assert_array_equal(r1[k], r2[k])
+
+
+def test_corrupt_checkpoint_raises(tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="cannot read checkpoint"):
+        SPMTPILCO.load(bad, gym.make("SPMTCartPole-v0"))
+    torch.save({"format": 99}, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="format"):
+        SPMTPILCO.load(tmp_path / "old.pt", gym.make("SPMTCartPole-v0"))
+
+
+def test_incomplete_or_foreign_checkpoints_raise(learned, tmp_path):
+    agent, _ = learned
+    state = agent_state(agent)
+    torch.save({k: v for k, v in state.items() if k != "policy"}, tmp_path / "short.pt")
+    with pytest.raises(ValueError, match=r"lacks \['policy'\]"):
+        SPMTPILCO.load(tmp_path / "short.pt", gym.make("SPMTCartPole-v0"))
+    torch.save({**state, "config": {**state["config"], "momentum": 0.9}}, tmp_path / "newer.pt")
+    with pytest.raises(ValueError, match="momentum"):
+        SPMTPILCO.load(tmp_path / "newer.pt", gym.make("SPMTCartPole-v0"))
+    torch.save({**state, "spec_state_names": ["a", "b", "c", "d"]}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="checkpoint is for states"):
+        SPMTPILCO.load(tmp_path / "other.pt", gym.make("SPMTCartPole-v0"))
+    agent.save(tmp_path / "ok.pt")
+    with pytest.raises(ValueError, match="needs the env"):
+        SPMTPILCO.load(tmp_path / "ok.pt")

@@ -1,0 +1,113 @@
+"""The ``spmt-rl`` command and run directories: train, evaluate, report, resume, independent controllers."""
+
+import json
+from dataclasses import replace
+
+import gymnasium as gym
+import pytest
+
+from spmt_rl.agents.spmt_pilco import SPMTPILCO
+from spmt_rl.experiments import presets, runs
+from spmt_rl.experiments.cli import main, report
+
+
+def test_cli_train_evaluate_and_resume(tmp_path):
+    run = tmp_path / "run"
+    assert main(["train", "--preset", "cartpole-tiny", "--run-dir", str(run), "--trials", "2", "--no-progress"]) == 0
+    assert (run / "checkpoint.pt").exists() and (run / "preset.json").exists()
+    assert main(["evaluate", str(run), "--rollouts", "2"]) == 0
+    out = json.loads((run / "evaluation.json").read_text())
+    assert set(out["targets"]) == {"-0.50", "+0.50"}
+    assert all(0 <= r["mean_cost_per_step"] <= 1 for r in out["targets"].values())
+    # the paper's protocol: 31 test targets, figures, results.json, and the report beside the paper
+    assert main(["evaluate", str(run), "--rollouts", "2", "--generalisation"]) == 0
+    res = json.loads((run / "results.json").read_text())
+    assert len(res["generalisation"]["mean_cost_per_step"]) == 31 and res["trials"] == 2
+    assert 0 <= res["mean_cost_covered"] <= res["max_cost_covered"] <= 1
+    for name in ("figure3.png", "figure4.png", "filmstrip_tau+0.3.png"):
+        assert (run / "figures" / name).stat().st_size > 1000
+    table = report([run], figure=tmp_path / "cmp" / "figure3_all.png")
+    assert (tmp_path / "cmp" / "figure3_all.png").stat().st_size > 1000
+    assert res["name"] in table and "0.2399" not in table  # a tiny preset has no paper numbers
+    # the run is named by its directory and carries the agent's settings, which tell experiments apart
+    assert res["name"] == "run" and res["preset"] == "cartpole-tiny" and "seed" not in res["config"]
+    cfg = SPMTPILCO.load(run / "checkpoint.pt", gym.make("SPMTCartPole-v0")).config
+    assert res["config"]["policy_iters"] == cfg.policy_iters
+    assert "cartpole-tiny" in table.split("experiment")[-1]  # the pooled table
+    assert main(["train", "--preset", "cartpole-tiny", "--run-dir", str(run), "--trials", "3", "--no-progress"]) == 0
+    assert len(SPMTPILCO.load(run / "checkpoint.pt", gym.make("SPMTCartPole-v0")).rollouts) == 3
+
+
+def test_cli_overrides_reach_a_new_run_and_are_saved(tmp_path):
+    run = tmp_path / "run"
+    argv = ["train", "--preset", "cartpole-tiny", "--run-dir", str(run), "--trials", "1", "--no-progress"]
+    assert main([*argv, "--seed", "4", "--policy-iters", "3", "--squash", "sat"]) == 0
+    cfg = SPMTPILCO.load(run / "checkpoint.pt", gym.make("SPMTCartPole-v0")).config
+    assert (cfg.seed, cfg.policy_iters, cfg.squash, cfg.horizon) == (4, 3, "sat", 10)
+    saved = runs.read_preset(run)
+    assert saved["name"] == "cartpole-tiny" and saved["seed"] == 4
+    assert saved["overrides"] == {"policy_iters": 3, "squash": "sat"}
+    with pytest.raises(SystemExit):
+        main(["train", "--preset", "cartpole-tiny", "--trials", "0"])
+    with pytest.raises(FileNotFoundError, match="preset.json"):
+        main(["evaluate", str(tmp_path / "nothing")])
+    with pytest.raises(FileNotFoundError, match="results.json"):
+        report([run])
+
+
+def test_preset_env_kwargs_reach_training_and_evaluation(tmp_path, monkeypatch):
+    """A preset's ``env_kwargs`` build the env of training (the agent's cost comes from its spec) and of
+    the evaluation."""
+    wide = replace(presets.PRESETS["cartpole-tiny"], env_kwargs={"cost_width": 0.5})
+    monkeypatch.setitem(presets.PRESETS, "tiny-wide", wide)
+    run = tmp_path / "run"
+    agent = runs.train("tiny-wide", run, trials=2, progress=False)
+    assert agent.spec.cost_width == 0.5
+    assert json.loads((run / "preset.json").read_text())["env_kwargs"] == {"cost_width": 0.5}
+    seen = []
+    original = runs.make_env
+    monkeypatch.setattr(runs, "make_env", lambda env_id, **kw: seen.append(kw) or original(env_id, **kw))
+    runs.evaluate(run, rollouts=2)
+    assert seen == [{"cost_width": 0.5}]
+    assert runs.load_agents(run)[0].spec.cost_width == 0.5
+
+
+def test_a_run_directory_of_another_preset_is_refused(tmp_path):
+    run = tmp_path / "run"
+    runs.train("cartpole-tiny", run, trials=1, progress=False)
+    with pytest.raises(ValueError, match="holds a run of preset 'cartpole-tiny', not 'cartpole-tiny-independent'"):
+        runs.train("cartpole-tiny-independent", run, trials=1, progress=False)
+    with pytest.raises(ValueError, match="holds a run of preset"):
+        main(["train", "--preset", "cartpole-tiny-independent", "--run-dir", str(run), "--no-progress"])
+    assert runs.read_preset(run)["name"] == "cartpole-tiny"
+    with pytest.raises(ValueError, match="unknown preset"):
+        runs.train("cartpole-huge", tmp_path / "other", progress=False)
+
+
+def test_cli_independent_controllers_nearest_target(tmp_path):
+    """Experiment 3's plumbing: one single-target agent per training target in its own sub-run, each
+    resumable, tested with the controller of the nearest training target."""
+    run = tmp_path / "exp3"
+    argv = ["train", "--preset", "cartpole-tiny-independent", "--run-dir", str(run), "--no-progress"]
+    assert main(argv) == 0
+    subs = sorted(p.name for p in run.iterdir() if p.is_dir())
+    assert subs == ["target+0.50", "target-0.50"]
+    env = gym.make("SPMTCartPole-v0")
+    for name, tau in (("target-0.50", -0.5), ("target+0.50", 0.5)):
+        a = SPMTPILCO.load(run / name / "checkpoint.pt", env)
+        assert a.training_targets.tolist() == [[tau]] and len(a.rollouts) == 2
+    assert main(["evaluate", str(run), "--rollouts", "2", "--generalisation"]) == 0
+    res = json.loads((run / "results.json").read_text())
+    assert res["trials"] == 4 and res["training_targets"] == [[-0.5], [0.5]]  # (n, T)
+    assert set(json.loads((run / "evaluation.json").read_text())["targets"]) == {"-0.50", "+0.50"}
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_independent_controllers_are_seeded_s_times_n_plus_i(tmp_path, seed):
+    """Controller ``i`` of ``n`` in a run with seed ``s`` has seed ``s * n + i``: no two runs share one."""
+    run = tmp_path / "run"
+    runs.train("cartpole-tiny-independent", run, trials=1, seed=seed, progress=False)
+    agents = runs.load_agents(run)
+    assert [a.training_targets.tolist() for a in agents] == [[[-0.5]], [[0.5]]]
+    assert [a.config.seed for a in agents] == [2 * seed, 2 * seed + 1]
+    assert runs.read_preset(run)["seed"] == seed

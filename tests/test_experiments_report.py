@@ -1,0 +1,66 @@
+"""The report: the table beside the paper's numbers and the pooling of seeds per experiment."""
+
+import numpy as np
+import pytest
+from helpers import results_row
+
+from spmt_rl.experiments.report import PAPER, aggregate_seeds, report_table
+
+
+def test_paper_numbers():
+    assert PAPER == {"exp1": (0.2399, 0.2380), "exp2": (0.2337, 0.2305), "exp3": (0.1598, 0.1419)}
+
+
+def test_report_table_has_paper_numbers():
+    rows = [
+        {"name": "exp1-seed0", "expected_at_-0.5": 0.25, "incurred_at_-0.5": 0.2612345,
+         "mean_cost_covered": 0.3, "mean_cost_between": 0.35},
+        {"name": "cartpole-exp3", "expected_at_-0.5": 0.17, "incurred_at_-0.5": 0.15,
+         "mean_cost_covered": 0.4, "mean_cost_between": None},
+        {"name": "other", "expected_at_-0.5": 0.5, "incurred_at_-0.5": 0.5,
+         "mean_cost_covered": 0.5, "mean_cost_between": 0.5},
+    ]  # fmt: skip
+    table = report_table(rows)
+    lines = table.splitlines()
+    exp1 = next(line for line in lines if line.startswith("exp1-seed0"))
+    assert "0.2399" in exp1 and "0.2380" in exp1 and "0.2612" in exp1
+    exp3 = next(line for line in lines if line.startswith("cartpole-exp3"))
+    assert "0.1598" in exp3 and "0.1419" in exp3 and exp3.split()[-1] == "-"
+    other = next(line for line in lines if line.startswith("other"))
+    assert other.split()[2] == "-" and other.split()[4] == "-"
+    assert "0.2337" not in table  # no exp2 row
+
+
+def test_aggregate_seeds_pools_each_experiment_over_its_seeds():
+    rows = [
+        results_row("cartpole-exp1", 0, 0.30, [0.9, 0.25, 0.35, 0.30, 0.9]),
+        results_row("cartpole-exp3", 0, 0.50, [0.9, 0.5, 0.5, 0.5, 0.9]),
+        results_row("cartpole-exp1", 1, 0.20, [0.9, 0.35, 0.25, 0.20, 0.1]),
+        results_row("cartpole-exp1", 2, 0.40, [0.9, 0.30, 0.30, 0.40, 0.2], policy_restarts=1),  # another experiment
+    ]
+    groups = aggregate_seeds(rows)
+    assert [g["group"] for g in groups] == ["cartpole-exp1", "cartpole-exp3", "cartpole-exp1 policy_restarts=1"]
+    g = groups[0]
+    assert g["seeds"] == [0, 1] and g["n"] == 2
+    assert g["mean_cost_covered_mean"] == pytest.approx(0.25)
+    assert (g["mean_cost_covered_min"], g["mean_cost_covered_max"]) == (0.20, 0.30)
+    assert g["incurred_at_-0.5_mean"] == pytest.approx(0.05)
+    np.testing.assert_allclose(g["seed_mean_curve"], [0.9, 0.30, 0.30, 0.25, 0.5])
+    # The claim is about the seed-averaged curve: its worst covered target (|tau| <= 1.2), not the
+    # mean of each seed's worst target (0.375 here) and not the uncovered -1.5 / +1.5.
+    assert g["max_seed_mean_covered"] == pytest.approx(0.30)
+    assert groups[2]["seeds"] == [2] and groups[2]["max_seed_mean_covered"] == pytest.approx(0.40)
+    table = report_table(rows)
+    pooled = next(line for line in table.splitlines() if line.startswith("cartpole-exp1  "))
+    assert "0.2500 [0.2000, 0.3000]" in pooled and pooled.split()[1] == "0,1" and "0.3000" in pooled
+
+
+def test_aggregate_seeds_rejects_a_run_given_twice_and_tolerates_missing_numbers():
+    a = results_row("cartpole-exp1", 0, 0.3, [0.9, 0.25, 0.35, 0.30, 0.9])
+    with pytest.raises(ValueError, match="more than once"):
+        aggregate_seeds([a, dict(a)])
+    b = dict(results_row("cartpole-exp1", 1, 0.3, [0.9, 0.25, 0.35, 0.30, 0.9]), mean_cost_between=None)
+    del b["generalisation"]
+    (g,) = aggregate_seeds([a, b])
+    assert g["mean_cost_between_mean"] is None and "seed_mean_curve" not in g
+    assert g["mean_cost_covered_mean"] == pytest.approx(0.3)
