@@ -65,6 +65,9 @@ class AgentConfig:
         policy_restarts: further searches per trial, each from the best parameters so far plus
             ``restart_noise * N(0, 1)`` on every parameter; the best objective wins (PILCO's local optima).
         restart_noise: standard deviation of those perturbations (in the parameters' own units).
+        restart_trials: run the restarts only in the first ``restart_trials`` policy trials (None: in
+            every trial). Later, the perturbations are still drawn, so the run's random stream, and
+            with it every later choice, is what it would have been had the restarts run and lost.
         gp_iters: L-BFGS iterations per GP fit.
         target_selection: ``"utility"`` (Eq. 25), ``"round_robin"`` or ``"random"``.
         sparse_threshold, num_inducing: when and how the GP goes sparse.
@@ -82,6 +85,7 @@ class AgentConfig:
     policy_iters: int = 50
     policy_restarts: int = 0
     restart_noise: float = 0.1
+    restart_trials: int | None = None
     gp_iters: int = 100
     target_selection: str = "utility"
     sparse_threshold: int = 300
@@ -126,6 +130,8 @@ def _checked_config(cfg: AgentConfig, spec: GoalEnvSpec, env) -> AgentConfig:
         raise ValueError(f"target_selection must be one of {TARGET_STRATEGIES}, got {cfg.target_selection!r}")
     for name in ("num_basis", "policy_iters", "gp_iters", "sparse_threshold", "num_inducing", "random_rollouts"):
         _positive_int(name, getattr(cfg, name))
+    if cfg.restart_trials is not None and (isinstance(cfg.restart_trials, bool) or cfg.restart_trials < 0):
+        raise ValueError(f"restart_trials must be None or a non-negative integer, got {cfg.restart_trials!r}")
     if isinstance(cfg.seed, bool) or not isinstance(cfg.seed, int | np.integer) or cfg.seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {cfg.seed!r}")
     if isinstance(cfg.policy_restarts, bool) or cfg.policy_restarts < 0 or not np.isfinite(cfg.restart_noise) \
@@ -319,6 +325,9 @@ class SPMTPILCO:
         """:meth:`optimize_policy`, then ``policy_restarts`` more searches from perturbed copies of the best
         parameters so far (perturbations drawn from the agent's generator); keeps the best.
 
+        Past the first ``restart_trials`` policy trials the restarts are skipped, their perturbations
+        drawn all the same (see :class:`AgentConfig`).
+
         Returns the summed ``iterations`` and ``evaluations``, the best ``objective`` and, with restarts,
         ``restart_objectives`` (the first search's objective, then each restart's).
         """
@@ -326,11 +335,15 @@ class SPMTPILCO:
         cfg = self.config
         if cfg.policy_restarts <= 0:
             return out
+        done = sum(1 for h in self.history if h["kind"] == "policy")
+        run = cfg.restart_trials is None or done < cfg.restart_trials
         params = [p for p in self.policy.parameters() if p.requires_grad]
         best = [p.detach().clone() for p in params]
         objectives = [out["objective"]]
         for _ in range(cfg.policy_restarts):
             noise = [cfg.restart_noise * torch.randn(v.shape, generator=self.generator, dtype=v.dtype) for v in best]
+            if not run:
+                continue
             _assign(params, [v + e for v, e in zip(best, noise, strict=True)])
             res = self.optimize_policy()
             objectives.append(res["objective"])
@@ -340,7 +353,8 @@ class SPMTPILCO:
                 out["objective"] = res["objective"]
                 best = [p.detach().clone() for p in params]
         _assign(params, best)
-        out["restart_objectives"] = objectives
+        if run:
+            out["restart_objectives"] = objectives
         return out
 
     def target_utilities(self, state_covs: np.ndarray | None = None) -> np.ndarray:

@@ -63,6 +63,25 @@ def test_restarts_keep_the_best_search(learned):
         agent.policy.load_state_dict(state)
 
 
+def test_skipped_restarts_leave_a_run_as_if_they_had_lost(small_agent):
+    """Past ``restart_trials`` the restarts are not run, but their perturbations are drawn: a run whose
+    restarts all lose is the same, bit for bit, with the restarts cut."""
+    kw = dict(policy_restarts=1, restart_noise=30.0, policy_iters=3)  # perturbations this large always lose
+    full = small_agent(**kw).learn(4)
+    cut = small_agent(**kw, restart_trials=1).learn(4)
+    objs = [h["policy_restart_objectives"] for h in full.history if h["kind"] == "policy"]
+    assert len(objs) == 3 and all(r[1] > r[0] for r in objs)  # the restarts lost
+    assert "policy_restart_objectives" in cut.history[1]
+    assert all("policy_restart_objectives" not in h for h in cut.history[2:])
+    assert sum(h["policy_evaluations"] for h in cut.history[2:]) < sum(h["policy_evaluations"] for h in full.history[2:])
+    for r1, r2 in zip(full.rollouts, cut.rollouts, strict=True):
+        for k in r1:
+            np.testing.assert_array_equal(r1[k], r2[k])
+    for p1, p2 in zip(full.policy.parameters(), cut.policy.parameters(), strict=True):
+        assert torch.equal(p1, p2)
+    assert torch.equal(full.generator.get_state(), cut.generator.get_state())
+
+
 def test_non_finite_objective_restores_parameters(learned, monkeypatch):
     agent, _ = learned
     before = [p.detach().clone() for p in agent.policy.parameters()]
