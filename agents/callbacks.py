@@ -156,7 +156,7 @@ def log_trial(writer, agent, rec: dict[str, Any], predicted: dict[str, np.ndarra
             writer.add_scalar(f"targets/utility/{i}", float(u), step)
     if agent.model.num_data:
         names = gp_input_names(agent.spec)
-        ell, noise = agent.model.lengthscales.numpy(), agent.model.noise_var.numpy()
+        ell, noise = agent.model.lengthscales.cpu().numpy(), agent.model.noise_var.cpu().numpy()
         for a, out in enumerate(agent.spec.state_names):
             writer.add_scalar(f"model/noise/{out}", float(noise[a]), step)
             for j, inp in enumerate(names):

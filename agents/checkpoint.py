@@ -3,11 +3,12 @@
 A checkpoint is a ``torch.save`` file of plain tensors, numbers, strings and lists (no pickled
 objects), written atomically: a temporary file, then a rename, so an interruption leaves either the
 old checkpoint or the new one. It is read with ``torch.load(weights_only=True)``, so loading one
-cannot execute code.
+cannot execute code. Tensors load to the CPU first (``map_location``) and move to the agent's device.
 
 Contents: the format number, the package version, the agent's configuration, the env's state
-names, every rollout, the GP (data, hyperparameters, inducing inputs), the policy's parameters, the
-states of the agent's two random generators, and the per-trial history.
+names, the device type the agent ran on, every rollout, the GP (data, hyperparameters, inducing
+inputs), the policy's parameters, the states of the agent's two random generators, and the
+per-trial history.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ def agent_state(agent) -> dict[str, Any]:
         "model": agent.model.state_dict() if agent.model.num_data else None,
         "policy": {k: v.detach().clone() for k, v in agent.policy.state_dict().items()},
         "torch_rng": agent.generator.get_state(),
+        "device": agent.device.type,
         "numpy_rng": _np_rng_state(agent.np_rng),
         "history": [_plain(h) for h in agent.history],
     }
@@ -61,7 +63,7 @@ def read_checkpoint(path: str | os.PathLike, config_type) -> dict[str, Any]:
             or its configuration has fields that ``config_type`` does not know.
     """
     try:
-        state = torch.load(path, weights_only=True)
+        state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - torch raises many types for corrupt files
         raise ValueError(f"cannot read checkpoint {path}: {e}") from e
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
@@ -89,9 +91,13 @@ def restore_agent(agent, state: dict[str, Any]) -> None:
     if state["model"] is not None:
         agent.model.load_state_dict(state["model"])
     if isinstance(agent.policy, RBFPolicy):  # the number of centres comes from the checkpoint
-        agent.policy.centres.data = torch.zeros_like(state["policy"]["centres"])
-        agent.policy.targets.data = torch.zeros_like(state["policy"]["targets"])
+        agent.policy.centres.data = torch.zeros_like(state["policy"]["centres"], device=agent.device)
+        agent.policy.targets.data = torch.zeros_like(state["policy"]["targets"], device=agent.device)
     agent.policy.load_state_dict(state["policy"])
+    saved = state.get("device", "cpu")
+    if saved != agent.device.type:
+        raise ValueError(f"the checkpoint's random generator is a {saved} one, the agent's a {agent.device.type} one: "
+                         f"resume on the same kind of device (device={saved!r})")
     agent.generator.set_state(state["torch_rng"])
     agent.np_rng.bit_generator.state = _np_rng_from_state(state["numpy_rng"])
     agent.history = list(state["history"])

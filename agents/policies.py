@@ -73,14 +73,14 @@ class PolicyFeatures:
 class Policy(nn.Module):
     """Base class: a map from the policy input `(..., P)` to pre-squash controls `(..., F)`."""
 
-    def __init__(self, features: PolicyFeatures, *, squash: str = "sin"):
+    def __init__(self, features: PolicyFeatures, *, squash: str = "sin", device=None):
         super().__init__()
         if squash not in SQUASHES:
             raise ValueError(f"unknown squash {squash!r}; choose one of {SQUASHES}")
         self.features = features
         self.squash = squash
         spec = features.spec
-        self.register_buffer("u_max", torch.tensor(spec.action_bound, dtype=_DT))
+        self.register_buffer("u_max", torch.tensor(spec.action_bound, dtype=_DT, device=device))
         self.input_dim, self.output_dim = features.dim, spec.action_dim
 
     def pre_squash(self, p: Tensor) -> Tensor:  # pragma: no cover - abstract
@@ -107,11 +107,12 @@ class Policy(nn.Module):
 class AffinePolicy(Policy):
     """``v = A p + b`` (paper section 5.2); ``A: (F, P)``, ``b: (F,)``, both initialised to ``init_scale * N(0, 1)``."""
 
-    def __init__(self, features: PolicyFeatures, *, init_scale: float = 0.0, generator=None, squash: str = "sin"):
-        super().__init__(features, squash=squash)
+    def __init__(self, features: PolicyFeatures, *, init_scale: float = 0.0, generator=None, squash: str = "sin",
+                 device=None):
+        super().__init__(features, squash=squash, device=device)
         F, P = self.output_dim, self.input_dim
-        self.A = nn.Parameter(init_scale * torch.randn(F, P, generator=generator, dtype=_DT))
-        self.b = nn.Parameter(init_scale * torch.randn(F, generator=generator, dtype=_DT))
+        self.A = nn.Parameter(init_scale * torch.randn(F, P, generator=generator, dtype=_DT, device=device))
+        self.b = nn.Parameter(init_scale * torch.randn(F, generator=generator, dtype=_DT, device=device))
 
     def pre_squash(self, p: Tensor) -> Tensor:
         return p @ self.A.T + self.b
@@ -140,20 +141,21 @@ class RBFPolicy(Policy):
         generator=None,
         squash: str = "sin",
     ):
-        super().__init__(features, squash=squash)
         centres = torch.as_tensor(centres, dtype=_DT)
+        device = centres.device
+        super().__init__(features, squash=squash, device=device)
         if centres.ndim != 2 or centres.shape[1] != self.input_dim:
             raise ValueError(f"centres must be (K, {self.input_dim}), got {tuple(centres.shape)}")
         K = centres.shape[0]
         self.centres = nn.Parameter(centres.clone())
         self.targets = nn.Parameter(
-            target_scale * torch.randn(K, self.output_dim, generator=generator, dtype=_DT)
+            target_scale * torch.randn(K, self.output_dim, generator=generator, dtype=_DT, device=device)
         )
         self.lengthscale_constraint = Positive()
         ell = (
-            torch.ones(self.input_dim, dtype=_DT)
+            torch.ones(self.input_dim, dtype=_DT, device=device)
             if lengthscale is None
-            else torch.as_tensor(lengthscale, dtype=_DT)
+            else torch.as_tensor(lengthscale, dtype=_DT, device=device)
         )
         self.raw_lengthscale = nn.Parameter(self.lengthscale_constraint.inverse_transform(ell.clone()))
         self.noise_var = 1e-4
@@ -170,7 +172,7 @@ class RBFPolicy(Policy):
     def _beta(self, ell: Tensor) -> Tensor:
         c = self.centres / ell
         d2 = (c[:, None] - c[None]).square().sum(-1)
-        K = torch.exp(-0.5 * d2) + self.noise_var * torch.eye(self.num_basis, dtype=_DT)
+        K = torch.exp(-0.5 * d2) + self.noise_var * torch.eye(self.num_basis, dtype=_DT, device=c.device)
         L = torch.linalg.cholesky(K)
         return torch.cholesky_solve(self.targets, L).T  # (F, K)
 
@@ -183,25 +185,26 @@ class RBFPolicy(Policy):
     def moments_fn(self):
         ell = self.lengthscale
         F = self.output_dim
-        gp = prepare_gp(self.centres, self._beta(ell), ell.expand(F, -1), torch.ones(F, dtype=_DT), validate=False)
+        ones = torch.ones(F, dtype=_DT, device=ell.device)
+        gp = prepare_gp(self.centres, self._beta(ell), ell.expand(F, -1), ones, validate=False)
         return lambda mean, cov: gp_moments_prepared(mean, cov, gp, solved_cross=True)
 
 
 def make_policy(
     kind: str, features: PolicyFeatures, *, num_basis: int = 100, centre_samples: Tensor | None = None,
-    generator: torch.Generator | None = None, squash: str = "sin",
+    generator: torch.Generator | None = None, squash: str = "sin", device=None,
 ) -> Policy:  # fmt: skip
-    """A policy by name: ``"rbf"`` (``num_basis`` centres from ``centre_samples (>= K, P)``) or ``"affine"``,
-    with the squash ``"sin"`` or ``"sat"``."""
+    """A policy by name: ``"rbf"`` (``num_basis`` centres from ``centre_samples (>= K, P)``, on their device) or
+    ``"affine"`` (on ``device``), with the squash ``"sin"`` or ``"sat"``."""
     if kind == "affine":
-        return AffinePolicy(features, generator=generator, squash=squash)
+        return AffinePolicy(features, generator=generator, squash=squash, device=device)
     if kind == "rbf":
         if centre_samples is None or centre_samples.shape[0] < num_basis:
             raise ValueError(f"the RBF policy needs at least num_basis = {num_basis} centre samples")
-        idx = torch.randperm(centre_samples.shape[0], generator=generator)[:num_basis]
+        dev = centre_samples.device
+        idx = torch.randperm(centre_samples.shape[0], generator=generator, device=dev)[:num_basis]
         names = features.names
-        ell = torch.tensor(
-            [0.7 if n.startswith(("sin(", "cos(", "d_sin(", "d_cos(")) else 1.0 for n in names]
-        )
-        return RBFPolicy(features, centre_samples[idx], lengthscale=ell.to(_DT), generator=generator, squash=squash)
+        ell = torch.tensor([0.7 if n.startswith(("sin(", "cos(", "d_sin(", "d_cos(")) else 1.0 for n in names],
+                           dtype=_DT, device=dev)  # fmt: skip
+        return RBFPolicy(features, centre_samples[idx], lengthscale=ell, generator=generator, squash=squash)
     raise ValueError(f"unknown policy {kind!r}; choose 'rbf' or 'affine'")

@@ -63,8 +63,10 @@ class Trajectory:
         return Trajectory(*(t.detach() for t in (self.means, self.covs, self.cost_means, self.cost_vars)))
 
 
-def _as_f64(x) -> Tensor:
-    return x.to(_DT) if isinstance(x, Tensor) else torch.tensor(np.asarray(x, dtype=np.float64))
+def _as_f64(x, device: torch.device) -> Tensor:
+    if isinstance(x, Tensor):
+        return x.to(dtype=_DT, device=device)
+    return torch.tensor(np.asarray(x, dtype=np.float64), device=device)
 
 
 class Propagator:
@@ -74,7 +76,7 @@ class Propagator:
         spec: the environment's description (state layout, angles, cost).
         policy: the policy (its parameters receive gradients through :meth:`__call__`).
         factors: GP factors of the dynamics model (``support (N, D_gp)``, ...), with ``inv_kernel``;
-            treated as constants (prepared once here).
+            treated as constants (prepared once here). Their device is the propagation's.
         target_cov: `(D, D)` target covariance ``Xi`` in state space, float64 and exactly symmetric, as
             :meth:`GoalEnvSpec.check_target_cov <spmt_rl.spec.GoalEnvSpec.check_target_cov>` returns it
             (zeros allowed). It is not checked again here.
@@ -90,7 +92,8 @@ class Propagator:
             raise ValueError("the dynamics GP's factors need inv_kernel (model uncertainty)")
         D, F, A = spec.state_dim, spec.action_dim, len(spec.angle_dims)
         self.spec, self.policy, self.factors, self.horizon = spec, policy, factors, int(horizon)
-        self.target_cov = torch.as_tensor(target_cov, dtype=_DT)
+        self.device = dev = factors.support.device
+        self.target_cov = torch.as_tensor(target_cov, dtype=_DT, device=dev)
         ang, plain = list(spec.angle_dims), list(spec.non_angle_dims)
         if factors.support.shape[-1] != len(plain) + 2 * A + F:
             raise ValueError(
@@ -100,7 +103,7 @@ class Propagator:
         self.gp = prepare_gp(*(t.detach() if t is not None else None for t in factors), validate=True)
 
         def ix(idx):
-            return torch.tensor(idx, dtype=torch.long)
+            return torch.tensor(idx, dtype=torch.long, device=dev)
 
         # z = [x (D), tau - x (D), trig of x's angles (2A), trig of (tau - x)'s angles (2A), v (F), u (F)]
         self._trig_idx = ix(ang + [D + a for a in ang])
@@ -118,7 +121,7 @@ class Propagator:
         self._aug_sq = (self._aug_idx[:, None], self._aug_idx[None, :])
         self._ang_sq = (self._ang[:, None], self._ang[None, :])
         self._ang_rep = self._ang.repeat_interleave(2)
-        self._cost_weight = torch.tensor(spec.cost_weight, dtype=_DT) / spec.cost_width**2
+        self._cost_weight = torch.tensor(spec.cost_weight, dtype=_DT, device=dev) / spec.cost_width**2
 
     @staticmethod
     def _append(z: Tensor, Z: Tensor, M: Tensor, V: Tensor, C: Tensor) -> tuple[Tensor, Tensor]:
@@ -183,7 +186,7 @@ class Propagator:
 
     def cost_centre(self, target_states: Tensor) -> Tensor:
         """The cost's centre: augmented target states `(B, D + 2A)` from state-space targets `(B, D)`."""
-        return torch.tensor(self.spec.augment(target_states.detach().cpu().numpy()), dtype=_DT)
+        return torch.tensor(self.spec.augment(target_states.detach().cpu().numpy()), dtype=_DT, device=self.device)
 
     def cost(self, m: Tensor, S: Tensor, centre: Tensor) -> tuple[Tensor, Tensor]:
         """Expected saturating cost and its variance `(B,)` at ``x ~ N(m, S)`` (centre from :meth:`cost_centre`)."""
@@ -193,10 +196,10 @@ class Propagator:
 
     def __call__(self, start_mean: Tensor, start_cov: Tensor, target_states: Tensor) -> Trajectory:
         """Predict ``H`` steps from ``x_0 ~ N(start_mean (D,), start_cov (D, D))`` for targets `(B, D)`."""
-        xi = torch.as_tensor(target_states, dtype=_DT)
+        xi = torch.as_tensor(target_states, dtype=_DT, device=self.device)
         B, D = xi.shape
-        m = _as_f64(start_mean).expand(B, D)
-        S = _as_f64(start_cov).expand(B, D, D)
+        m = _as_f64(start_mean, self.device).expand(B, D)
+        S = _as_f64(start_cov, self.device).expand(B, D, D)
         centre = self.cost_centre(xi)
         pol = self.policy.moments_fn()
         means, covs, ecs, vcs = [m], [S], [], []

@@ -153,6 +153,8 @@ class SPMTPILCO:
         seed: seed of the agent's random choices.
         log_dir: run directory for TensorBoard logs and checkpoints (None: no logging, no checkpoints).
         progress: show progress bars.
+        device: where the model, the policy and the predictions live (default: the CPU; e.g. ``"cuda"``).
+            Rollouts and the data they produce stay NumPy arrays, converted at the env boundary.
         **config: further :class:`AgentConfig` fields.
     """
 
@@ -166,6 +168,7 @@ class SPMTPILCO:
         seed: int = 0,
         log_dir: str | os.PathLike | None = None,
         progress: bool = True,
+        device: torch.device | str | None = None,
         **config,
     ):
         unknown = set(config) - set(AgentConfig.__dataclass_fields__)
@@ -178,14 +181,15 @@ class SPMTPILCO:
         self.env, self.spec = env, spec
         self.log_dir = Path(log_dir) if log_dir is not None else None
         self.progress = progress
-        self.generator = torch.Generator().manual_seed(self.config.seed)
+        self.device = torch.device("cpu" if device is None else device)
+        self.generator = torch.Generator(self.device).manual_seed(self.config.seed)
         self.np_rng = np.random.default_rng(self.config.seed)
-        self.target_cov = torch.tensor(self.config.target_cov, dtype=_DT)
+        self.target_cov = torch.tensor(self.config.target_cov, dtype=_DT, device=self.device)
         self.features = PolicyFeatures(spec)
         self.model = GPModel(
             spec.state_dim + len(spec.angle_dims) + spec.action_dim, spec.state_dim,
             sparse_threshold=self.config.sparse_threshold, num_inducing=self.config.num_inducing,
-            max_iter=self.config.gp_iters, generator=self.generator,
+            max_iter=self.config.gp_iters, generator=self.generator, device=self.device,
         )  # fmt: skip
         self.policy = self._new_policy()
         self.rollouts: list[dict[str, np.ndarray]] = []  # states, actions, next_states, costs, target
@@ -196,7 +200,7 @@ class SPMTPILCO:
 
     @classmethod
     def from_config(cls, env, config: AgentConfig, **kwargs) -> SPMTPILCO:
-        """An agent from an :class:`AgentConfig` (``kwargs``: ``log_dir``, ``progress``)."""
+        """An agent from an :class:`AgentConfig` (``kwargs``: ``log_dir``, ``progress``, ``device``)."""
         cfg = {k: getattr(config, k) for k in AgentConfig.__dataclass_fields__}
         return cls(env, cfg.pop("training_targets"), cfg.pop("target_cov"), **cfg, **kwargs)
 
@@ -209,25 +213,25 @@ class SPMTPILCO:
     @property
     def target_states(self) -> torch.Tensor:
         """`(n, D)` state-space images of the training targets."""
-        return torch.as_tensor(self.spec.target_state(self.training_targets), dtype=_DT)
+        return torch.as_tensor(self.spec.target_state(self.training_targets), dtype=_DT, device=self.device)
 
     def _new_policy(self) -> Policy:
         cfg, spec = self.config, self.spec
         n = max(cfg.num_basis, 1) * 4
         x0 = torch.as_tensor(np.random.default_rng(cfg.seed).multivariate_normal(
-            spec.start_mean, spec.start_cov, size=n), dtype=_DT)  # fmt: skip
-        idx = torch.randint(len(self.training_targets), (n,), generator=self.generator)
+            spec.start_mean, spec.start_cov, size=n), dtype=_DT, device=self.device)  # fmt: skip
+        idx = torch.randint(len(self.training_targets), (n,), generator=self.generator, device=self.device)
         samples = self.features(x0, self.target_states[idx])
         return make_policy(cfg.policy, self.features, num_basis=cfg.num_basis, centre_samples=samples,
-                           generator=self.generator, squash=cfg.squash)  # fmt: skip
+                           generator=self.generator, squash=cfg.squash, device=self.device)  # fmt: skip
 
     # ----------------------------------------------------------------- acting
     def act(self, state, target) -> np.ndarray:
         """Deterministic action `(F,)` (or `(B, F)`) for states `(D,)`/`(B, D)` and targets `(T,)`/`(B, T)`."""
-        s = torch.as_tensor(np.asarray(state, dtype=np.float64))
-        t = torch.as_tensor(self.spec.target_state(np.asarray(target, dtype=np.float64)))
+        s = torch.as_tensor(np.asarray(state, dtype=np.float64), device=self.device)
+        t = torch.as_tensor(self.spec.target_state(np.asarray(target, dtype=np.float64)), device=self.device)
         with torch.no_grad():
-            return self.policy.act(s, t).numpy()
+            return self.policy.act(s, t).cpu().numpy()
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         """Stable-Baselines3-style: ``(action, None)`` for a ``Dict`` observation (single or batched).
@@ -251,11 +255,11 @@ class SPMTPILCO:
             traj = self._propagator()(
                 self.spec.start_mean if start_mean is None else start_mean,
                 self.spec.start_cov if start_cov is None else start_cov,
-                torch.as_tensor(self.spec.target_state(t), dtype=_DT),
+                torch.as_tensor(self.spec.target_state(t), dtype=_DT, device=self.device),
             )
         return {
-            "state_mean": traj.means.numpy(), "state_cov": traj.covs.numpy(),
-            "cost_mean": traj.cost_means.numpy(), "cost_var": traj.cost_vars.numpy(),
+            "state_mean": traj.means.cpu().numpy(), "state_cov": traj.covs.cpu().numpy(),
+            "cost_mean": traj.cost_means.cpu().numpy(), "cost_var": traj.cost_vars.cpu().numpy(),
         }  # fmt: skip
 
     # ----------------------------------------------------------------- learning
@@ -341,7 +345,8 @@ class SPMTPILCO:
         best = [p.detach().clone() for p in params]
         objectives = [out["objective"]]
         for _ in range(cfg.policy_restarts):
-            noise = [cfg.restart_noise * torch.randn(v.shape, generator=self.generator, dtype=v.dtype) for v in best]
+            noise = [cfg.restart_noise * torch.randn(v.shape, generator=self.generator, dtype=v.dtype, device=v.device)
+                     for v in best]
             if not run:
                 continue
             _assign(params, [v + e for v, e in zip(best, noise, strict=True)])
@@ -460,7 +465,9 @@ class SPMTPILCO:
         """Restore an agent from :meth:`save` (or a run's ``checkpoint.pt``); ``env`` is needed to act/learn.
 
         Loading uses ``torch.load(weights_only=True)``: a checkpoint cannot execute code.
-        ``kwargs``: ``log_dir``, ``progress``.
+        ``kwargs``: ``log_dir``, ``progress``, ``device`` (tensors are loaded to the CPU first, so a checkpoint
+        written on a GPU loads on a machine without one; resuming exactly needs the same device type, whose
+        random generator the checkpoint holds).
 
         Raises:
             ValueError: the file is corrupt, not a checkpoint, or of an incompatible format or environment.

@@ -26,7 +26,7 @@ the RBF policy, formed in the forward and, for the GP's ``inv_kernel`` diagonal 
 ``2 N^2 (2 (D + 1))`` products per pair); ``bound_s = n_exp / exp2_rate + n_flop / gemm_rate`` and
 ``x_bound = time / bound_s``.
 
-Usage: ``python benchmarks/bench_propagation.py [--quick] [--repeats R] [--threads T] [--json FILE]``.
+Usage: ``python benchmarks/bench_propagation.py [--quick] [--repeats R] [--threads T] [--device D] [--json FILE]``.
 """
 
 from __future__ import annotations
@@ -65,6 +65,15 @@ QUICK = [Case(200, 1, "affine"), Case(200, 5, "rbf"), Case(700, 5, "rbf")]
 TARGETS = {1: [0.0], 5: [-1.0, -0.5, 0.0, 0.5, 1.0]}
 
 
+DEVICE = torch.device("cpu")  # set from --device in main()
+
+
+def _sync() -> None:
+    """Wait for the device's queued work (timings on a GPU)."""
+    if DEVICE.type == "cuda":
+        torch.cuda.synchronize(DEVICE)
+
+
 def make_agent(case: Case, seed: int = 0):
     """An agent whose GP is fitted to ``case.n`` random-action transitions, policy parameters perturbed."""
     import gymnasium as gym
@@ -75,6 +84,7 @@ def make_agent(case: Case, seed: int = 0):
     env = gym.make("SPMTCartPole-v0")
     xi = np.diag([0.1**2, 0, 0, 0]) if case.targets > 1 else None
     agent = SPMTPILCO(env, TARGETS[case.targets], xi, policy=case.policy, horizon=H, seed=seed, progress=False,
+                      device=DEVICE,
                       gp_iters=30)
     while sum(len(r["states"]) for r in agent.rollouts) < case.n:
         agent.rollouts.append(agent._rollout(agent.training_targets[0], random_actions=True))
@@ -85,7 +95,7 @@ def make_agent(case: Case, seed: int = 0):
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for p in agent.policy.parameters():
-            p.add_(0.1 * torch.randn(p.shape, generator=g, dtype=F64))
+            p.add_(0.1 * torch.randn(p.shape, generator=g, dtype=F64).to(DEVICE))
     return agent
 
 
@@ -120,24 +130,28 @@ def counts(agent) -> tuple[float, float]:
 
 
 def gemm_rate(threads: int) -> float:
-    a = torch.randn(1024, 1024, dtype=F64)
+    a = torch.randn(1024, 1024, dtype=F64, device=DEVICE)
     c = a @ a
+    _sync()
     t0 = time.perf_counter()
     reps = 5
     for _ in range(reps):
         torch.mm(a, a, out=c)
+    _sync()
     return reps * 2 * 1024**3 / (time.perf_counter() - t0)
 
 
 def exp_rate(fn=torch.exp) -> float:
     """Elements per second of ``fn`` (``torch.exp`` or ``torch.exp2``) on 4 M float64 values."""
-    x = -20 * torch.rand(2**22, dtype=F64)
+    x = -20 * torch.rand(2**22, dtype=F64, device=DEVICE)
     y = torch.empty_like(x)
     fn(x, out=y)
     reps = 10
+    _sync()
     t0 = time.perf_counter()
     for _ in range(reps):
         fn(x, out=y)
+    _sync()
     return reps * x.numel() / (time.perf_counter() - t0)
 
 
@@ -180,6 +194,7 @@ def time_case(case: Case, agent, one_eval, repeats: int, gemm: float, expr: floa
     for _ in range(repeats):
         t0, c0 = time.perf_counter(), time.process_time()
         loss = one_eval()
+        _sync()
         times.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
     t = statistics.median(times)
@@ -215,10 +230,13 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="two cases only")
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    ap.add_argument("--device", default="cpu", help="where the agent computes (e.g. cuda; default cpu)")
     ap.add_argument("--json", default=None, help="also write the results to this file")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    global DEVICE
+    DEVICE = torch.device(args.device)
     # the kernel takes its exponentials as exp2 (spmt_rl.moments._kernel.LOG2E), so exp2's rate is the bound's
     gemm, exp_plain, expr = gemm_rate(torch.get_num_threads()), exp_rate(torch.exp), exp_rate(torch.exp2)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs; "

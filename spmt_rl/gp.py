@@ -102,7 +102,7 @@ def robust_cholesky(A: torch.Tensor, *, name: str = "matrix", max_tries: int = 6
     if not bool((info > 0).any()):
         return L
     scale = A.diagonal(dim1=-2, dim2=-1).mean(-1, keepdim=True).clamp_min(1e-300)
-    eye = torch.eye(A.shape[-1], dtype=A.dtype)
+    eye = torch.eye(A.shape[-1], dtype=A.dtype, device=A.device)
     for k in range(max_tries):
         jitter = scale * 10.0 ** (-10 + k)
         L, info = torch.linalg.cholesky_ex(A + jitter.unsqueeze(-1) * eye)
@@ -116,9 +116,9 @@ def robust_cholesky(A: torch.Tensor, *, name: str = "matrix", max_tries: int = 6
     raise NotPSDError(f"Cholesky of {name} failed even with jitter {jitter.max().item():.1e}")
 
 
-def _check_data(X, Y) -> tuple[torch.Tensor, torch.Tensor]:
-    X = torch.as_tensor(X, dtype=_DTYPE)
-    Y = torch.as_tensor(Y, dtype=_DTYPE)
+def _check_data(X, Y, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    X = torch.as_tensor(X, dtype=_DTYPE, device=device)
+    Y = torch.as_tensor(Y, dtype=_DTYPE, device=device)
     if X.ndim != 2 or Y.ndim != 2 or X.shape[0] != Y.shape[0]:
         raise ValueError(f"need inputs (N, D) and targets (N, E); got {tuple(X.shape)} and {tuple(Y.shape)}")
     if X.shape[0] < 2:
@@ -144,7 +144,9 @@ class GPModel:
         snr_max: signal-to-noise ratio ``s / n`` beyond which the curb bites.
         lengthscale_ratio: how far (as a factor) lengthscales may stray from the inputs' spread.
         noise_floor: lower bound of the noise variances.
-        generator: random source for choosing the initial inducing inputs (a seeded ``torch.Generator``).
+        generator: random source for choosing the initial inducing inputs (a seeded ``torch.Generator`` on
+            ``device``; default: one seeded with 0).
+        device: where the data, the hyperparameters and the factors live (default: the CPU).
     """
 
     def __init__(
@@ -159,6 +161,7 @@ class GPModel:
         lengthscale_ratio: float = 100.0,
         noise_floor: float = 1e-8,
         generator: torch.Generator | None = None,
+        device: torch.device | str | None = None,
     ):
         if input_dim < 1 or output_dim < 1:
             raise ValueError(f"input_dim and output_dim must be >= 1, got {input_dim}, {output_dim}")
@@ -170,7 +173,10 @@ class GPModel:
         self.sparse_threshold, self.num_inducing = int(sparse_threshold), int(num_inducing)
         self.max_iter = int(max_iter)
         self.snr_max, self.lengthscale_ratio, self.noise_floor = snr_max, lengthscale_ratio, noise_floor
-        self.generator = generator if generator is not None else torch.Generator().manual_seed(0)
+        self.device = torch.device("cpu" if device is None else device)
+        self.generator = generator if generator is not None else torch.Generator(self.device).manual_seed(0)
+        if self.generator.device.type != self.device.type:
+            raise ValueError(f"the generator is on {self.generator.device}, the model on {self.device}")
         self._model: _BatchGP | None = None
         self._factors: GPFactors | None = None
         self._input_std: torch.Tensor | None = None
@@ -201,13 +207,13 @@ class GPModel:
         """Replace the training data, keeping the current hyperparameters (warm start).
 
         Args:
-            X: `(N, D)` inputs.
+            X: `(N, D)` inputs (any device or array; moved to the model's device).
             Y: `(N, E)` targets.
 
         Raises:
             ValueError: wrong shapes or NaN/inf (naming the offending rows).
         """
-        X, Y = _check_data(X, Y)
+        X, Y = _check_data(X, Y, self.device)
         if X.shape[1] != self.input_dim or Y.shape[1] != self.output_dim:
             raise ValueError(
                 f"expected inputs (N, {self.input_dim}) and targets (N, {self.output_dim}), "
@@ -217,9 +223,9 @@ class GPModel:
         sparse = X.shape[0] > self.sparse_threshold
         likelihood = gpytorch.likelihoods.GaussianLikelihood(
             batch_shape=torch.Size([self.output_dim]), noise_constraint=GreaterThan(self.noise_floor)
-        ).to(_DTYPE)
+        ).to(dtype=_DTYPE, device=self.device)
         inducing = self._initial_inducing(X, old) if sparse else None
-        model = _BatchGP(X, Y, likelihood, inducing).to(_DTYPE)
+        model = _BatchGP(X, Y, likelihood, inducing).to(dtype=_DTYPE, device=self.device)
         if old is None:
             self._init_hypers(model, X, Y)
         else:
@@ -234,7 +240,7 @@ class GPModel:
             prev = old.covar_module.inducing_points.detach()
             if prev.shape[-2] == M:
                 return prev.clone()
-        idx = torch.randperm(X.shape[0], generator=self.generator)[:M]
+        idx = torch.randperm(X.shape[0], generator=self.generator, device=self.device)[:M]
         return X[idx].clone()
 
     def _init_hypers(self, model, X, Y):
@@ -352,7 +358,7 @@ class GPModel:
     def _exact_factors(self) -> GPFactors:
         X, Y = self.train_inputs, self.train_targets
         ell, sf2, sn2 = self.lengthscales, self.signal_var, self.noise_var
-        eye = torch.eye(X.shape[0], dtype=_DTYPE)
+        eye = torch.eye(X.shape[0], dtype=_DTYPE, device=self.device)
         K = _se_kernel(X, X, ell, sf2) + sn2[:, None, None] * eye
         L = robust_cholesky(K, name="the GP kernel matrix")
         beta = torch.cholesky_solve(Y.T.unsqueeze(-1), L).squeeze(-1)
@@ -371,7 +377,7 @@ class GPModel:
         Z = self._model.covar_module.inducing_points.detach()  # (M, D), shared by the outputs
         ell, sf2, sn2 = self.lengthscales, self.signal_var, self.noise_var
         M = Z.shape[-2]
-        eye = torch.eye(M, dtype=_DTYPE)
+        eye = torch.eye(M, dtype=_DTYPE, device=self.device)
         Kmm = _se_kernel(Z, Z, ell, sf2)
         Kmn = _se_kernel(Z, X, ell, sf2)
         L = robust_cholesky(Kmm, name="the inducing-point kernel matrix")
@@ -394,7 +400,7 @@ class GPModel:
         differs from the bound the hyperparameters were fitted to.
         """
         F = self.factors()
-        X = torch.as_tensor(X, dtype=_DTYPE)
+        X = torch.as_tensor(X, dtype=_DTYPE, device=self.device)
         if X.ndim != 2 or X.shape[1] != self.input_dim:
             raise ValueError(f"X must be (N*, {self.input_dim}), got {tuple(X.shape)}")
         k = _se_kernel(F.support, X, F.lengthscales, F.signal_var)  # (E, N, N*)
@@ -405,7 +411,7 @@ class GPModel:
     def gpytorch_posterior(self, X) -> tuple[torch.Tensor, torch.Tensor]:
         """GPyTorch's own eval-mode latent posterior mean and variance `(N*, E)` (for checking)."""
         self._require_data()
-        X = torch.as_tensor(X, dtype=_DTYPE)
+        X = torch.as_tensor(X, dtype=_DTYPE, device=self.device)
         self._model.eval()
         with self._settings(), torch.no_grad():
             post = self._model(X)
