@@ -13,7 +13,12 @@ per-trial history.
 
 from __future__ import annotations
 
+import hashlib
+import io
+import logging
 import os
+import shutil
+import zipfile
 from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Any
@@ -23,10 +28,16 @@ import torch
 
 from spmt_rl import __version__
 
-__all__ = ["CHECKPOINT_FORMAT", "agent_state", "read_checkpoint", "restore_agent", "save_checkpoint"]
+__all__ = ["CHECKPOINT_FORMAT", "agent_state", "previous_checkpoint", "read_checkpoint", "read_state",
+           "restore_agent", "save_checkpoint", "write_state"]
 
-#: The layout version; :func:`read_checkpoint` refuses any other.
-CHECKPOINT_FORMAT = 1
+log = logging.getLogger(__name__)
+
+#: The layout version written: 2 seals the state with a SHA-256 digest. Format 1 (plain, no digest) is
+#: still read, checked by the zip archive's CRCs.
+CHECKPOINT_FORMAT = 2
+_READABLE = (1, 2)
+_KEYS = {"config", "spec_state_names", "rollouts", "model", "policy", "torch_rng", "numpy_rng", "history"}
 
 
 def agent_state(agent) -> dict[str, Any]:
@@ -46,33 +57,117 @@ def agent_state(agent) -> dict[str, Any]:
     }
 
 
-def save_checkpoint(agent, path: str | os.PathLike) -> None:
-    """Write :func:`agent_state` to ``path`` atomically (temporary file, then rename)."""
+def previous_checkpoint(path: str | os.PathLike) -> Path:
+    """Where :func:`save_checkpoint` keeps the checkpoint that ``path`` replaced: ``<stem>.prev<suffix>``."""
     path = Path(path)
+    return path.with_name(f"{path.stem}.prev{path.suffix}")
+
+
+def save_checkpoint(agent, path: str | os.PathLike) -> None:
+    """Write :func:`agent_state` to ``path``, sealed with its SHA-256 digest, atomically.
+
+    The new file is written beside ``path``, read back and verified, and only then renamed over
+    ``path``. The checkpoint it replaces, if it verifies, is kept as :func:`previous_checkpoint`,
+    so a damaged file never costs more than the last trial.
+
+    Raises:
+        ValueError: ``path`` is a directory.
+    """
+    write_state(agent_state(agent), path)
+
+
+def write_state(state: dict[str, Any], path: str | os.PathLike) -> None:
+    """Seal a checkpoint dictionary and write it to ``path`` as :func:`save_checkpoint` does."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"checkpoint path {path} is a directory; name a file, e.g. {path / 'agent.pt'}")
     path.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    payload = buf.getvalue()
+    sealed = {"format": CHECKPOINT_FORMAT, "sha256": hashlib.sha256(payload).hexdigest(),
+              "payload": torch.frombuffer(bytearray(payload), dtype=torch.uint8)}  # fmt: skip
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(agent_state(agent), tmp)
-    os.replace(tmp, path)
+    try:
+        torch.save(sealed, tmp)
+        read_state(tmp)
+        if path.exists():
+            try:
+                read_state(path)
+            except ValueError as e:
+                log.warning("not keeping %s as the previous checkpoint: %s", path, e)
+            else:
+                prev, prev_tmp = previous_checkpoint(path), path.with_name(path.name + ".prev.tmp")
+                shutil.copyfile(path, prev_tmp)
+                os.replace(prev_tmp, prev)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def read_state(path: str | os.PathLike) -> dict[str, Any]:
+    """The state dictionary of a checkpoint file whose archive CRCs and (format 2) digest check out.
+
+    Raises:
+        ValueError: the file is unreadable, truncated or corrupt, or not a checkpoint of a readable format.
+    """
+    path = Path(path)
+    try:
+        with zipfile.ZipFile(path) as z:
+            bad = z.testzip()
+    except (OSError, zipfile.BadZipFile) as e:
+        raise ValueError(f"cannot read checkpoint {path}: {e}") from None
+    if bad is not None:
+        raise ValueError(f"checkpoint {path} is corrupt: its record {bad!r} fails its CRC check")
+    try:
+        outer = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - torch raises many types for corrupt files
+        raise ValueError(f"cannot read checkpoint {path}: {e}") from e
+    fmt = outer.get("format") if isinstance(outer, dict) else None
+    if fmt not in _READABLE:
+        found = fmt if isinstance(outer, dict) else type(outer).__name__
+        raise ValueError(f"{path} is not an spmt-rl checkpoint of format {' or '.join(map(str, _READABLE))} "
+                         f"(found {found})")  # fmt: skip
+    if fmt == 1:
+        return outer
+    payload = outer.get("payload")
+    sealed = isinstance(payload, torch.Tensor) and payload.dtype == torch.uint8 and isinstance(outer.get("sha256"), str)
+    if not sealed:
+        raise ValueError(f"checkpoint {path} is corrupt: no sealed payload")
+    data = payload.numpy().tobytes()
+    if hashlib.sha256(data).hexdigest() != outer["sha256"]:
+        raise ValueError(f"checkpoint {path} is corrupt: its contents do not match their SHA-256 digest")
+    try:
+        return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001
+        raise ValueError(f"cannot read checkpoint {path}: {e}") from e
+
+
+def _version(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(p) for p in str(text).split("+")[0].split(".")[:3])
+    except ValueError:
+        raise ValueError(f"unreadable package version {text!r}") from None
 
 
 def read_checkpoint(path: str | os.PathLike, config_type) -> dict[str, Any]:
-    """Read and check a checkpoint; its ``config`` becomes a ``config_type`` instance.
+    """Read and verify a checkpoint; its ``config`` becomes a ``config_type`` instance.
 
     Raises:
-        ValueError: the file is unreadable or corrupt, not a checkpoint of :data:`CHECKPOINT_FORMAT`,
-            or its configuration has fields that ``config_type`` does not know.
+        ValueError: the file is unreadable, truncated or corrupt (CRC or digest), not a checkpoint of a
+            readable format, written by a newer spmt-rl, incomplete, or its configuration has fields
+            that ``config_type`` does not know.
     """
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - torch raises many types for corrupt files
-        raise ValueError(f"cannot read checkpoint {path}: {e}") from e
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        found = state.get("format") if isinstance(state, dict) else type(state).__name__
-        raise ValueError(f"{path} is not an spmt-rl checkpoint of format {CHECKPOINT_FORMAT} (found {found})")
-    missing = {"config", "spec_state_names", "rollouts", "model", "policy", "torch_rng", "numpy_rng",
-               "history"} - set(state)  # fmt: skip
+    state = read_state(Path(path))
+    missing = _KEYS - set(state)
     if missing:
         raise ValueError(f"checkpoint {path} lacks {sorted(missing)}")
+    written = state.get("package_version", "0")
+    if _version(written) > _version(__version__):
+        raise ValueError(f"checkpoint {path} was written by spmt-rl {written}, newer than this {__version__}; "
+                         "upgrade spmt-rl to read it")  # fmt: skip
+    if not isinstance(state["config"], dict):
+        raise ValueError(f"checkpoint {path} has no configuration dictionary")
     known = {f.name for f in fields(config_type)}
     unknown = set(state["config"]) - known
     if unknown:
@@ -82,25 +177,87 @@ def read_checkpoint(path: str | os.PathLike, config_type) -> dict[str, Any]:
 
 
 def restore_agent(agent, state: dict[str, Any]) -> None:
-    """Put a checkpoint's data, model, policy, generators and history into a freshly built ``agent``."""
+    """Put a checkpoint's data, model, policy, generators and history into a freshly built ``agent``.
+
+    Raises:
+        ValueError: the checkpoint is for another env, or holds rollouts, model or policy tensors of the
+            wrong shape or with NaN/inf, or generator states that do not load.
+    """
     from .policies import RBFPolicy
 
-    if list(agent.spec.state_names) != list(state["spec_state_names"]):
-        raise ValueError(f"checkpoint is for states {state['spec_state_names']}, env has {agent.spec.state_names}")
-    agent.rollouts = [{k: v.numpy() for k, v in r.items()} for r in state["rollouts"]]
+    spec = agent.spec
+    if list(spec.state_names) != list(state["spec_state_names"]):
+        raise ValueError(f"checkpoint is for states {state['spec_state_names']}, env has {spec.state_names}")
+    agent.rollouts = [_checked_rollout(i, r, spec) for i, r in enumerate(_as_list(state["rollouts"], "rollouts"))]
     if state["model"] is not None:
-        agent.model.load_state_dict(state["model"])
+        _check_finite("model", state["model"])
+        try:
+            agent.model.load_state_dict(state["model"])
+        except (KeyError, RuntimeError, TypeError) as e:
+            raise ValueError(f"the checkpoint's GP model does not load: {e}") from None
+    pol = state["policy"]
+    if not isinstance(pol, dict):
+        raise ValueError("the checkpoint's policy is not a dictionary of tensors")
+    _check_finite("policy", pol)
     if isinstance(agent.policy, RBFPolicy):  # the number of centres comes from the checkpoint
-        agent.policy.centres.data = torch.zeros_like(state["policy"]["centres"], device=agent.device)
-        agent.policy.targets.data = torch.zeros_like(state["policy"]["targets"], device=agent.device)
-    agent.policy.load_state_dict(state["policy"])
+        P, F = agent.policy.input_dim, agent.policy.output_dim
+        c, t = pol.get("centres"), pol.get("targets")
+        if c is None or t is None or c.ndim != 2 or c.shape[1] != P or tuple(t.shape) != (c.shape[0], F):
+            raise ValueError(f"the checkpoint's RBF policy needs centres (K, {P}) and targets (K, {F}), got "
+                             f"{None if c is None else tuple(c.shape)} and {None if t is None else tuple(t.shape)}")
+        agent.policy.centres.data = torch.zeros_like(c, device=agent.device)
+        agent.policy.targets.data = torch.zeros_like(t, device=agent.device)
+    expected = {k: tuple(v.shape) for k, v in agent.policy.state_dict().items()}
+    got = {k: tuple(v.shape) for k, v in pol.items() if isinstance(v, torch.Tensor)}
+    if got != expected:
+        raise ValueError(f"the checkpoint's policy tensors {got} do not fit this policy {expected}")
+    agent.policy.load_state_dict(pol)
     saved = state.get("device", "cpu")
     if saved != agent.device.type:
         raise ValueError(f"the checkpoint's random generator is a {saved} one, the agent's a {agent.device.type} one: "
                          f"resume on the same kind of device (device={saved!r})")
-    agent.generator.set_state(state["torch_rng"])
-    agent.np_rng.bit_generator.state = _np_rng_from_state(state["numpy_rng"])
-    agent.history = list(state["history"])
+    try:
+        agent.generator.set_state(state["torch_rng"])
+        agent.np_rng.bit_generator.state = _np_rng_from_state(state["numpy_rng"])
+    except (RuntimeError, TypeError, ValueError, KeyError) as e:
+        raise ValueError(f"the checkpoint's random generator states do not load: {e}") from None
+    agent.history = [h for h in _as_list(state["history"], "history") if isinstance(h, dict)]
+    if len(agent.history) != len(state["history"]):
+        raise ValueError("the checkpoint's history holds entries that are not records")
+
+
+def _as_list(x, name: str) -> list:
+    if not isinstance(x, list):
+        raise ValueError(f"the checkpoint's {name} is not a list")
+    return x
+
+
+def _check_finite(name: str, tree) -> None:
+    """NaN anywhere in the tensors of a (nested) dictionary, or inf outside a constraint's bounds (an
+    unbounded constraint is stored as inf), is a ``ValueError`` naming the entry."""
+    if isinstance(tree, dict):
+        for k, v in tree.items():
+            _check_finite(f"{name}.{k}", v)
+    elif isinstance(tree, torch.Tensor) and tree.is_floating_point():
+        bad = torch.isnan(tree) if "constraint" in name else ~torch.isfinite(tree)
+        if bool(bad.any()):
+            raise ValueError(f"the checkpoint's {name} holds NaN or inf")
+
+
+def _checked_rollout(i: int, r, spec) -> dict[str, np.ndarray]:
+    """A checkpoint's rollout ``i`` as NumPy arrays, checked against the env's sizes."""
+    if not isinstance(r, dict) or set(r) != {"states", "actions", "next_states", "costs", "target"}:
+        raise ValueError(f"the checkpoint's rollout {i} is not a rollout record")
+    out = {k: v.numpy() for k, v in r.items()}
+    H = len(out["states"])
+    D, F, T = spec.state_dim, spec.action_dim, spec.target_dim
+    shapes = {"states": (H, D), "actions": (H, F), "next_states": (H, D), "costs": (H,), "target": (T,)}
+    for k, shape in shapes.items():
+        if out[k].shape != shape:
+            raise ValueError(f"the checkpoint's rollout {i} has {k} of shape {out[k].shape}, expected {shape}")
+        if k != "costs" and not np.all(np.isfinite(out[k])):
+            raise ValueError(f"the checkpoint's rollout {i} has NaN or inf in its {k}")
+    return out
 
 
 def _np_rng_state(rng: np.random.Generator) -> dict:

@@ -35,11 +35,11 @@ from spmt_rl.rollout import rollout
 from spmt_rl.spec import GoalEnvSpec
 
 from .callbacks import CheckpointCallback, ProgressCallback, TensorBoardCallback
-from .checkpoint import read_checkpoint, restore_agent, save_checkpoint
+from .checkpoint import previous_checkpoint, read_checkpoint, restore_agent, save_checkpoint
 from .policies import SQUASHES, Policy, PolicyFeatures, make_policy
 from .propagation import Propagator, Trajectory
 
-__all__ = ["AgentConfig", "SPMTPILCO"]
+__all__ = ["AgentConfig", "SPMTPILCO", "check_config"]
 
 log = logging.getLogger(__name__)
 _DT = torch.float64
@@ -107,9 +107,15 @@ def _positive_int(name: str, value) -> int:
     return int(value)
 
 
-def _checked_config(cfg: AgentConfig, spec: GoalEnvSpec, env) -> AgentConfig:
-    """The one validation of an agent's configuration; returns it normalised (targets `(n, T)` lists,
-    ``Xi`` an exactly symmetric `(D, D)` list, the horizon resolved)."""
+def check_config(cfg: AgentConfig, env) -> AgentConfig:
+    """The one validation of an agent's configuration for ``env``; returns it normalised (targets `(n, T)`
+    lists, ``Xi`` an exactly symmetric `(D, D)` list, the horizon resolved).
+
+    Raises:
+        TypeError: ``env`` has no ``goal_spec``.
+        ValueError: a setting out of range, naming it, its value and what is accepted.
+    """
+    spec = _spec_of(env)
     if len(cfg.training_targets) == 0:
         raise ValueError("training_targets must not be empty")
     raw = np.asarray(cfg.training_targets, dtype=np.float64).reshape(len(cfg.training_targets), -1)
@@ -177,7 +183,7 @@ class SPMTPILCO:
         cfg = AgentConfig(training_targets=list(training_targets), target_cov=target_cov, policy=policy,
                           horizon=horizon, seed=seed, **config)  # fmt: skip
         spec = _spec_of(env)
-        self.config = _checked_config(cfg, spec, env)
+        self.config = check_config(cfg, env)
         self.env, self.spec = env, spec
         self.log_dir = Path(log_dir) if log_dir is not None else None
         self.progress = progress
@@ -470,13 +476,26 @@ class SPMTPILCO:
         random generator the checkpoint holds).
 
         Raises:
-            ValueError: the file is corrupt, not a checkpoint, or of an incompatible format or environment.
+            ValueError: the file is corrupt (its zip CRCs or SHA-256 digest fail), truncated, not a checkpoint, of
+                an unknown format, written by a newer spmt-rl, for another environment, or holds a configuration
+                or tensors that do not validate. Where the previous checkpoint (``checkpoint.prev.pt`` beside a
+                run's ``checkpoint.pt``) exists, the message says how to resume from it.
         """
-        state = read_checkpoint(path, AgentConfig)
         if env is None:
             raise ValueError("SPMTPILCO.load needs the env (its goal_spec defines the agent's layout)")
-        agent = cls.from_config(env, state["config"], **kwargs)
-        restore_agent(agent, state)
+        try:
+            state = read_checkpoint(path, AgentConfig)
+            try:
+                agent = cls.from_config(env, state["config"], **kwargs)
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"checkpoint {path} holds a configuration that does not validate: {e}") from None
+            restore_agent(agent, state)
+        except ValueError as e:
+            prev = previous_checkpoint(path)
+            if not prev.exists():
+                raise
+            raise ValueError(f"{e}. The checkpoint before it, {prev}, is kept: copy it over {path} to resume "
+                             "from one trial earlier") from None
         return agent
 
 

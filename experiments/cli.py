@@ -59,6 +59,7 @@ def _non_negative(text: str) -> int:
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="spmt-rl", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
     sub = parser.add_subparsers(dest="command", required=True)
     presets = "\n".join(f"  {k:<26} {p.description}" for k, p in PRESETS.items())
     t = sub.add_parser("train", help="train (or resume) a preset", epilog=f"presets:\n{presets}",
@@ -88,8 +89,19 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the command; user errors print one line to stderr and return 2 (``--debug``: the traceback)."""
     args = _parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%Y-%m-%d %H:%M:%S")
+    try:
+        return _run(args)
+    except (ValueError, TypeError, FileNotFoundError) as e:
+        if args.debug:
+            raise
+        sys.stderr.write(f"spmt-rl {args.command}: error: {e}\n")
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
     if args.command == "train":
         from .runs import train
 

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from spmt_rl.agents import SPMTPILCO
+from spmt_rl.agents.spmt_pilco import check_config
 
 from .presets import PRESETS, Preset, make_env
 
@@ -49,36 +50,59 @@ def train(preset: str, run_dir: Path, trials: int | None = None, seed: int = 0, 
         The agent (the last one for independent presets, whose agents live in ``run_dir/target<tau>``).
 
     Raises:
-        ValueError: an unknown preset, or ``run_dir`` holds a run of another preset.
+        ValueError: an unknown preset or setting, a setting out of range (checked before anything is
+            written), or ``run_dir`` holds a run of another preset, seed or overrides.
     """
     p = _preset(preset)
     run_dir = Path(run_dir)
     trials = p.trials if trials is None else trials
-    saved = run_dir / "preset.json"
-    if saved.exists():
-        name = json.loads(saved.read_text()).get("name")
-        if name != preset:
-            raise ValueError(f"{run_dir} holds a run of preset {name!r}, not {preset!r}")
+    try:
+        config = replace(p.agent, seed=seed, **overrides)
+    except TypeError:
+        raise ValueError(f"unknown agent settings {sorted(set(overrides) - set(asdict(p.agent)))}") from None
+    n = len(config.training_targets)
+    if p.independent:  # controller i of seed s: seed s * n + i, so no two runs share a controller seed
+        targets = config.training_targets
+        configs = [replace(config, training_targets=[t], seed=seed * n + i) for i, t in enumerate(targets)]
     else:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        saved.write_text(json.dumps({"name": preset, **asdict(p), "seed": seed, "overrides": overrides}, indent=2))
-    config = replace(p.agent, seed=seed, **overrides)
-    if not p.independent:
-        return _train_one(p, config, run_dir, trials, progress)
-    agent, n = None, len(config.training_targets)
-    for i, tau in enumerate(config.training_targets):
-        sub = _sub_run(run_dir, tau)
-        log.info("independent controller %d/%d: target %s in %s", i + 1, n, tau, sub)
-        agent = _train_one(p, replace(config, training_targets=[tau], seed=seed * n + i), sub, trials, progress)
+        configs = [config]
+    env = make_env(p.env_id, **p.env_kwargs)
+    for c in configs:  # every setting is checked before anything is written
+        check_config(c, env)
+    _claim(run_dir, preset, p, seed, overrides)
+    agent = None
+    for i, c in enumerate(configs):
+        sub = _sub_run(run_dir, c.training_targets[0]) if p.independent else run_dir
+        if p.independent:
+            log.info("independent controller %d/%d: target %s in %s", i + 1, n, c.training_targets[0], sub)
+        agent = _train_one(env, c, sub, trials, progress)
     return agent
 
 
+def _claim(run_dir: Path, preset: str, p: Preset, seed: int, overrides: dict) -> None:
+    """Write ``preset.json`` for a new run; for an existing one, refuse another preset, seed or overrides."""
+    saved = run_dir / "preset.json"
+    if not saved.exists():
+        run_dir.mkdir(parents=True, exist_ok=True)
+        saved.write_text(json.dumps({"name": preset, **asdict(p), "seed": seed, "overrides": overrides}, indent=2))
+        return
+    old = json.loads(saved.read_text())
+    diff = []
+    if old.get("name") != preset:
+        diff.append(f"preset {old.get('name')!r} (now {preset!r})")
+    if old.get("seed", seed) != seed:
+        diff.append(f"seed {old.get('seed')} (now {seed})")
+    before = old.get("overrides") or {}
+    changed = {k: (before.get(k), v) for k, v in overrides.items() if before.get(k) != v}
+    diff += [f"{k} = {a!r} (now {b!r})" for k, (a, b) in changed.items()]
+    if diff:
+        raise ValueError(f"{run_dir} holds a run made with " + ", ".join(diff)
+                         + "; resume it with its own settings, or choose another --run-dir")
 def _sub_run(run_dir: Path, tau) -> Path:
     return run_dir / f"target{float(np.asarray(tau).reshape(-1)[0]):+.2f}"
 
 
-def _train_one(p: Preset, config, run_dir: Path, trials: int, progress: bool) -> SPMTPILCO:
-    env = make_env(p.env_id, **p.env_kwargs)
+def _train_one(env, config, run_dir: Path, trials: int, progress: bool) -> SPMTPILCO:
     ckpt = run_dir / "checkpoint.pt"
     if ckpt.exists():
         log.info("resuming %s", ckpt)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from spmt_rl.agents.checkpoint import CHECKPOINT_FORMAT, agent_state, read_checkpoint
+from spmt_rl.agents.checkpoint import CHECKPOINT_FORMAT, agent_state, read_checkpoint, read_state, write_state
 from spmt_rl.agents.spmt_pilco import SPMTPILCO, AgentConfig
 
 
@@ -23,10 +23,16 @@ def test_save_load_round_trip_gives_identical_predictions(learned, tmp_path):
 
 
 def test_checkpoint_holds_plain_data_of_its_format(learned, tmp_path):
-    """The file loads with ``weights_only=True`` and carries the format, the config and every rollout."""
+    """The file loads with ``weights_only=True``: a SHA-256-sealed payload that carries the format, the config
+    and every rollout."""
+    import hashlib
+
     agent, _ = learned
     agent.save(tmp_path / "agent.pt")
-    raw = torch.load(tmp_path / "agent.pt", weights_only=True)
+    sealed = torch.load(tmp_path / "agent.pt", weights_only=True)
+    assert sealed["format"] == CHECKPOINT_FORMAT == 2 and set(sealed) == {"format", "sha256", "payload"}
+    assert hashlib.sha256(sealed["payload"].numpy().tobytes()).hexdigest() == sealed["sha256"]
+    raw = read_state(tmp_path / "agent.pt")
     assert raw["format"] == CHECKPOINT_FORMAT == agent_state(agent)["format"]
     assert raw["spec_state_names"] == ["x", "x_dot", "theta_dot", "theta"]
     assert len(raw["rollouts"]) == 3 and raw["config"]["horizon"] == 8
@@ -68,13 +74,13 @@ def test_corrupt_checkpoint_raises(tmp_path):
 def test_incomplete_or_foreign_checkpoints_raise(learned, tmp_path):
     agent, _ = learned
     state = agent_state(agent)
-    torch.save({k: v for k, v in state.items() if k != "policy"}, tmp_path / "short.pt")
+    write_state({k: v for k, v in state.items() if k != "policy"}, tmp_path / "short.pt")
     with pytest.raises(ValueError, match=r"lacks \['policy'\]"):
         SPMTPILCO.load(tmp_path / "short.pt", gym.make("SPMTCartPole-v0"))
-    torch.save({**state, "config": {**state["config"], "momentum": 0.9}}, tmp_path / "newer.pt")
+    write_state({**state, "config": {**state["config"], "momentum": 0.9}}, tmp_path / "newer.pt")
     with pytest.raises(ValueError, match="momentum"):
         SPMTPILCO.load(tmp_path / "newer.pt", gym.make("SPMTCartPole-v0"))
-    torch.save({**state, "spec_state_names": ["a", "b", "c", "d"]}, tmp_path / "other.pt")
+    write_state({**state, "spec_state_names": ["a", "b", "c", "d"]}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="checkpoint is for states"):
         SPMTPILCO.load(tmp_path / "other.pt", gym.make("SPMTCartPole-v0"))
     agent.save(tmp_path / "ok.pt")

@@ -49,8 +49,9 @@ def test_cli_overrides_reach_a_new_run_and_are_saved(tmp_path):
     assert saved["overrides"] == {"policy_iters": 3, "squash": "sat"}
     with pytest.raises(SystemExit):
         main(["train", "--preset", "cartpole-tiny", "--trials", "0"])
+    assert main(["evaluate", str(tmp_path / "nothing")]) == 2  # no preset.json: one line, status 2
     with pytest.raises(FileNotFoundError, match="preset.json"):
-        main(["evaluate", str(tmp_path / "nothing")])
+        main(["--debug", "evaluate", str(tmp_path / "nothing")])
     with pytest.raises(FileNotFoundError, match="results.json"):
         report([run])
 
@@ -72,16 +73,34 @@ def test_preset_env_kwargs_reach_training_and_evaluation(tmp_path, monkeypatch):
     assert runs.load_agents(run)[0].spec.cost_width == 0.5
 
 
-def test_a_run_directory_of_another_preset_is_refused(tmp_path):
+def test_a_run_directory_of_another_preset_seed_or_setting_is_refused(tmp_path, capsys):
     run = tmp_path / "run"
-    runs.train("cartpole-tiny", run, trials=1, progress=False)
-    with pytest.raises(ValueError, match="holds a run of preset 'cartpole-tiny', not 'cartpole-tiny-independent'"):
+    runs.train("cartpole-tiny", run, trials=1, progress=False, policy_iters=4)
+    with pytest.raises(ValueError, match=r"preset 'cartpole-tiny' \(now 'cartpole-tiny-independent'\)"):
         runs.train("cartpole-tiny-independent", run, trials=1, progress=False)
-    with pytest.raises(ValueError, match="holds a run of preset"):
-        main(["train", "--preset", "cartpole-tiny-independent", "--run-dir", str(run), "--no-progress"])
-    assert runs.read_preset(run)["name"] == "cartpole-tiny"
+    with pytest.raises(ValueError, match=r"seed 0 \(now 3\)"):
+        runs.train("cartpole-tiny", run, trials=1, seed=3, progress=False, policy_iters=4)
+    with pytest.raises(ValueError, match=r"policy_iters = 4 \(now 7\)"):
+        runs.train("cartpole-tiny", run, trials=1, progress=False, policy_iters=7)
+    runs.train("cartpole-tiny", run, trials=2, progress=False)  # no overrides given: the run's own settings
+    saved = runs.read_preset(run)
+    assert saved["name"] == "cartpole-tiny" and saved["overrides"] == {"policy_iters": 4}
+    # the CLI: one line on stderr, exit status 2, no traceback
+    assert main(["train", "--preset", "cartpole-tiny-independent", "--run-dir", str(run), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("spmt-rl train: error: ") and "Traceback" not in err and err.count("\n") == 1
+    with pytest.raises(ValueError, match="holds a run made with"):
+        main(["--debug", "train", "--preset", "cartpole-tiny-independent", "--run-dir", str(run), "--no-progress"])
     with pytest.raises(ValueError, match="unknown preset"):
         runs.train("cartpole-huge", tmp_path / "other", progress=False)
+
+
+def test_nothing_is_written_for_settings_that_do_not_validate(tmp_path):
+    with pytest.raises(ValueError, match="policy_iters"):
+        runs.train("cartpole-tiny", tmp_path / "bad", progress=False, policy_iters=0)
+    with pytest.raises(ValueError, match="unknown agent settings"):
+        runs.train("cartpole-tiny", tmp_path / "bad", progress=False, momentum=0.9)
+    assert not (tmp_path / "bad").exists()
 
 
 def test_cli_independent_controllers_nearest_target(tmp_path):

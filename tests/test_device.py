@@ -21,13 +21,14 @@ def test_explicit_cpu_equals_the_default(small_agent):
 
 def test_checkpoint_records_the_device_and_refuses_a_mismatched_resume(small_agent, tmp_path):
     from spmt_rl.agents import SPMTPILCO
+    from spmt_rl.agents.checkpoint import read_state, write_state
 
     agent = small_agent().learn(2)
     agent.save(tmp_path / "a.pt")
-    state = torch.load(tmp_path / "a.pt", weights_only=True)
+    state = read_state(tmp_path / "a.pt")
     assert state["device"] == "cpu"
     state["device"] = "cuda"
-    torch.save(state, tmp_path / "b.pt")
+    write_state(state, tmp_path / "b.pt")
     with pytest.raises(ValueError, match="same kind of device"):
         SPMTPILCO.load(tmp_path / "b.pt", agent.env)
 
