@@ -7,7 +7,7 @@ event          ``info``                                                         
 ============== ================================================================ ===========
 learn_start    ``{"n_trials": n}``                                              no
 model_fit      the trial's record so far (``nll``, ``model_fit_s``, ...)        yes
-search_start   ``{"max_iter": m}`` (once per L-BFGS search, restarts included)  no
+search_start   ``{"max_iter": m, "label": ...}`` (per L-BFGS search, restarts too) no
 search_step    ``{"iteration": i, "max_iter": m, "objective": best so far}``    no
 search_end     the search's result (``objective``, ``iterations``, ...)         no
 policy_search  the trial's record so far                                        yes
@@ -33,6 +33,8 @@ and, at trial 0, the text ``config``.
 from __future__ import annotations
 
 import os
+import sys
+import time
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -45,27 +47,39 @@ __all__ = ["CheckpointCallback", "ProgressCallback", "TensorBoardCallback", "cos
 
 
 class ProgressCallback:
-    """tqdm bars: one over the trials, one over the iterations of each L-BFGS search."""
+    """tqdm bars: one over the trials (elapsed time and the last trial's duration: trials grow with the
+    data, so a rate-based estimate of the time left would mislead), one over the iterations of each
+    L-BFGS search, labelled (``policy search``, ``restart 1/1``, ...).
 
-    def __init__(self):
+    When stderr is not a terminal (a log file), bars are redrawn at most every ``log_interval`` seconds.
+    """
+
+    def __init__(self, log_interval: float = 30.0):
         self._trials = self._search = None
+        self._last = 0.0
+        self._interval = 0.1 if sys.stderr.isatty() else log_interval
 
     def __call__(self, agent, event: str, info: dict[str, Any]) -> None:
         from tqdm.auto import tqdm
 
         if event == "learn_start":
             n = info["n_trials"]
-            self._trials = tqdm(total=n, desc="trials", initial=min(len(agent.rollouts), n))
+            self._trials = tqdm(total=n, desc="trials", initial=min(len(agent.rollouts), n), mininterval=self._interval,
+                                bar_format="{desc}: {n_fmt}/{total_fmt} |{bar}| {elapsed} elapsed{postfix}")
+            self._last = time.perf_counter()
         elif event == "search_start":
-            self._search = tqdm(total=info["max_iter"], desc="policy search", leave=False)
+            self._search = tqdm(total=info["max_iter"], desc=info.get("label", "policy search"), leave=False,
+                                mininterval=self._interval)
         elif event == "search_step" and self._search is not None:
-            self._search.n = info["iteration"]
-            self._search.set_postfix(J=f"{info['objective']:.3f}")
-            self._search.refresh()
+            self._search.set_postfix(J=f"{info['objective']:.3f}", refresh=False)
+            self._search.update(info["iteration"] - self._search.n)  # redraws at most every mininterval
         elif event == "search_end" and self._search is not None:
             self._search.close()
             self._search = None
         elif event == "rollout" and self._trials is not None:
+            now = time.perf_counter()
+            self._trials.set_postfix_str(f"last trial {now - self._last:.0f} s", refresh=False)
+            self._last = now
             self._trials.update(1)
         elif event == "learn_end":
             for bar in (self._search, self._trials):
@@ -98,7 +112,10 @@ class TensorBoardCallback:
                 from torch.utils.tensorboard import SummaryWriter
 
                 self.log_dir.mkdir(parents=True, exist_ok=True)
-                self._writer = SummaryWriter(str(self.log_dir))
+                # a resumed run redoes the trial after its checkpoint: hide what an interrupted run had
+                # logged from that trial on, so no step appears twice
+                purge = info["trial"] if info["trial"] > 0 else None
+                self._writer = SummaryWriter(str(self.log_dir), purge_step=purge)
                 if info["trial"] == 0:
                     rows = "\n".join(f"| {k} | `{v}` |" for k, v in asdict(agent.config).items())
                     self._writer.add_text("config", f"| option | value |\n|---|---|\n{rows}", 0)

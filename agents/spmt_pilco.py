@@ -118,8 +118,18 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
     spec = _spec_of(env)
     if len(cfg.training_targets) == 0:
         raise ValueError("training_targets must not be empty")
-    raw = np.asarray(cfg.training_targets, dtype=np.float64).reshape(len(cfg.training_targets), -1)
-    targets = np.array([spec.check_target(t) for t in raw])
+    try:
+        raw = np.asarray(cfg.training_targets, dtype=np.float64).reshape(len(cfg.training_targets), -1)
+    except (TypeError, ValueError):
+        raise ValueError(f"training_targets must be numbers or (n, {spec.target_dim}) arrays of numbers, "
+                         f"got {cfg.training_targets!r}") from None
+    targets = []
+    for i, t in enumerate(raw):
+        try:
+            targets.append(spec.check_target(t))
+        except ValueError as e:
+            raise ValueError(f"training_targets[{i}]: {e}") from None
+    targets = np.array(targets)
     xi = spec.check_target_cov(cfg.target_cov)
     limit = getattr(getattr(env, "spec", None), "max_episode_steps", None)
     horizon = cfg.horizon if cfg.horizon is not None else limit
@@ -203,6 +213,7 @@ class SPMTPILCO:
         #: predicted state and cost distributions of the last rollout's target (None after a random one)
         self.last_prediction: dict[str, np.ndarray] | None = None
         self._callbacks: list[Callback] = []
+        self._clock = (0, 0.0, 0.0)
 
     @classmethod
     def from_config(cls, env, config: AgentConfig, **kwargs) -> SPMTPILCO:
@@ -233,11 +244,33 @@ class SPMTPILCO:
 
     # ----------------------------------------------------------------- acting
     def act(self, state, target) -> np.ndarray:
-        """Deterministic action `(F,)` (or `(B, F)`) for states `(D,)`/`(B, D)` and targets `(T,)`/`(B, T)`."""
-        s = torch.as_tensor(np.asarray(state, dtype=np.float64), device=self.device)
-        t = torch.as_tensor(self.spec.target_state(np.asarray(target, dtype=np.float64)), device=self.device)
+        """Deterministic action `(F,)` (or `(B, F)`) for states `(D,)`/`(B, D)` and targets `(T,)`/`(B, T)`.
+
+        Raises:
+            ValueError: a state or target of the wrong size, with NaN/inf, or a target out of range.
+        """
+        state, target = self._checked_inputs(state, target)
+        s = torch.as_tensor(state, device=self.device)
+        t = torch.as_tensor(self.spec.target_state(target), device=self.device)
         with torch.no_grad():
             return self.policy.act(s, t).cpu().numpy()
+
+    def _checked_inputs(self, state, target) -> tuple[np.ndarray, np.ndarray]:
+        spec = self.spec
+        try:
+            x = np.asarray(state, dtype=np.float64)
+            t = np.asarray(target, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"state and target must be arrays of numbers, got {state!r} and {target!r}") from None
+        if x.shape[-1:] != (spec.state_dim,) or t.shape[-1:] != (spec.target_dim,) or x.ndim > 2 or t.ndim > 2:
+            raise ValueError(f"state must be ({spec.state_dim},) or (B, {spec.state_dim}) and target "
+                             f"({spec.target_dim},) or (B, {spec.target_dim}); got {x.shape} and {t.shape}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"state (the observation) holds NaN or inf: {x.tolist() if x.size < 20 else '...'}")
+        if not np.all(np.isfinite(t)) or np.any(t < spec.target_low) or np.any(t > spec.target_high):
+            raise ValueError(f"target must be finite and within [{spec.target_low.tolist()}, "
+                             f"{spec.target_high.tolist()}], got {t.tolist() if t.size < 20 else '...'}")
+        return x, t
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         """Stable-Baselines3-style: ``(action, None)`` for a ``Dict`` observation (single or batched).
@@ -307,7 +340,7 @@ class SPMTPILCO:
                 go = False
         return go
 
-    def optimize_policy(self, max_iter: int | None = None) -> dict[str, Any]:
+    def optimize_policy(self, max_iter: int | None = None, label: str = "policy search") -> dict[str, Any]:
         """Minimise the objective over the policy parameters with L-BFGS (strong Wolfe).
 
         A non-finite loss or gradient, or a failed factorisation in the prediction (a line-search trial
@@ -317,7 +350,7 @@ class SPMTPILCO:
         prop = self._propagator()
         params = [p for p in self.policy.parameters() if p.requires_grad]
         max_iter = max_iter or self.config.policy_iters
-        self._emit("search_start", {"max_iter": max_iter})
+        self._emit("search_start", {"max_iter": max_iter, "label": label})
 
         def on_eval(iteration: int, best: float) -> None:
             self._emit("search_step", {"iteration": iteration, "max_iter": max_iter, "objective": best})
@@ -350,13 +383,13 @@ class SPMTPILCO:
         params = [p for p in self.policy.parameters() if p.requires_grad]
         best = [p.detach().clone() for p in params]
         objectives = [out["objective"]]
-        for _ in range(cfg.policy_restarts):
+        for k in range(cfg.policy_restarts):
             noise = [cfg.restart_noise * torch.randn(v.shape, generator=self.generator, dtype=v.dtype, device=v.device)
                      for v in best]
             if not run:
                 continue
             _assign(params, [v + e for v, e in zip(best, noise, strict=True)])
-            res = self.optimize_policy()
+            res = self.optimize_policy(label=f"restart {k + 1}/{cfg.policy_restarts}")
             objectives.append(res["objective"])
             out["iterations"] += res["iterations"]
             out["evaluations"] += res["evaluations"]
@@ -409,6 +442,7 @@ class SPMTPILCO:
         n_trials = _positive_int("n_trials", n_trials)
         extra = [] if callback is None else list(callback) if isinstance(callback, Sequence) else [callback]
         self._callbacks = self._default_callbacks() + extra
+        self._clock = (n_trials, time.perf_counter(), time.perf_counter())  # total, start, last trial's end
         self._emit("learn_start", {"n_trials": n_trials})
         try:
             self._learn(n_trials)
@@ -458,7 +492,11 @@ class SPMTPILCO:
     def _end_trial(self, rec: dict[str, Any]) -> bool:
         rec["target"] = self.training_targets[rec["target_index"]].tolist()
         self.history.append(rec)
-        log.info("trial %d (%s): cost sum %.3f", rec["trial"], rec["kind"], rec["cost_sum"])
+        n, start, last = self._clock
+        now = time.perf_counter()
+        self._clock = (n, start, now)
+        log.info("trial %d (%s), %d/%d done: cost sum %.3f; %.0f s, %s elapsed", rec["trial"], rec["kind"],
+                 rec["trial"] + 1, n, rec["cost_sum"], now - last, _hms(now - start))
         return self._emit("rollout", rec)
 
     # ----------------------------------------------------------------- persistence
@@ -497,6 +535,11 @@ class SPMTPILCO:
             raise ValueError(f"{e}. The checkpoint before it, {prev}, is kept: copy it over {path} to resume "
                              "from one trial earlier") from None
         return agent
+
+
+def _hms(seconds: float) -> str:
+    s = int(round(seconds))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
 
 
 def _assign(params: list[torch.Tensor], values: list[torch.Tensor]) -> None:

@@ -89,3 +89,38 @@ def test_returning_false_stops_learning_after_that_event(small_agent, stop_at):
 
     agent = small_agent().learn(n_trials=3, callback=cb)
     assert len(agent.rollouts) == 1 and events[-2:] == [stop_at, "learn_end"]
+
+
+def test_a_resume_after_a_kill_between_log_and_checkpoint_logs_no_step_twice(small_agent, tmp_path, monkeypatch):
+    """The trial after the last checkpoint is redone on resume; what the interrupted run had logged of it is
+    purged, so every trial appears once in TensorBoard."""
+    import gymnasium as gym
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from spmt_rl.agents import SPMTPILCO, CheckpointCallback
+
+    original = CheckpointCallback.__call__
+
+    def dies_at_trial_2(self, agent, event, info):
+        if event == "rollout" and info["trial"] == 2:
+            raise KeyboardInterrupt  # killed after TensorBoard got trial 2, before its checkpoint
+        return original(self, agent, event, info)
+
+    monkeypatch.setattr(CheckpointCallback, "__call__", dies_at_trial_2)
+    with pytest.raises(KeyboardInterrupt):
+        small_agent(tmp_path).learn(4)
+    monkeypatch.setattr(CheckpointCallback, "__call__", original)
+    agent = SPMTPILCO.load(tmp_path / "checkpoint.pt", gym.make("SPMTCartPole-v0"), log_dir=tmp_path, progress=False)
+    assert len(agent.history) == 2
+    agent.learn(4)
+    acc = EventAccumulator(str(tmp_path), size_guidance={"scalars": 0})
+    acc.Reload()
+    assert [e.step for e in acc.Scalars("rollout/cost_sum")] == [0, 1, 2, 3]
+    assert acc.Scalars("rollout/cost_sum")[2].value == pytest.approx(agent.history[2]["cost_sum"])
+
+
+def test_progress_bars_label_the_restarts_and_report_no_time_left(small_agent, capsys):
+    small_agent(progress=True, policy_restarts=1).learn(2)
+    err = capsys.readouterr().err
+    assert "restart 1/1" in err and "policy search" in err
+    assert "elapsed" in err and "last trial" in err and "<" not in err.split("trials:")[-1].split("\n")[0]
