@@ -118,17 +118,12 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
     spec = _spec_of(env)
     if len(cfg.training_targets) == 0:
         raise ValueError("training_targets must not be empty")
-    try:
-        raw = np.asarray(cfg.training_targets, dtype=np.float64).reshape(len(cfg.training_targets), -1)
-    except (TypeError, ValueError):
-        raise ValueError(f"training_targets must be numbers or (n, {spec.target_dim}) arrays of numbers, "
-                         f"got {cfg.training_targets!r}") from None
     targets = []
-    for i, t in enumerate(raw):
+    for i, t in enumerate(cfg.training_targets):  # each as given: a bool or a string is no target
         try:
             targets.append(spec.check_target(t))
-        except ValueError as e:
-            raise ValueError(f"training_targets[{i}]: {e}") from None
+        except (TypeError, ValueError) as e:
+            raise type(e)(f"training_targets[{i}]: {e}") from None
     targets = np.array(targets)
     xi = spec.check_target_cov(cfg.target_cov)
     limit = getattr(getattr(env, "spec", None), "max_episode_steps", None)

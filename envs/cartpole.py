@@ -11,7 +11,10 @@ vectorised environment, so both give the same numbers for the same seeds and act
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+import reprlib
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
 from typing import Any
 
 import gymnasium as gym
@@ -47,18 +50,101 @@ _UNBOUNDED = np.finfo(np.float64).max
 _X, _XDOT, _THDOT, _TH = range(4)
 
 
+# ----------------------------------------------------------------------------- argument checks
+def _contains_bool(value) -> bool:
+    """Whether ``value`` is a bool or a (nested) list/tuple holding one (numpy would turn it into 1.0)."""
+    return isinstance(value, bool | np.bool_) or (
+        isinstance(value, list | tuple) and any(_contains_bool(v) for v in value)
+    )
+
+
+def _kind(value, arr: np.ndarray) -> str:
+    """What a rejected non-real value is, for a message: a bool or its dtype."""
+    return "booleans are not numbers here" if _contains_bool(value) or arr.dtype.kind == "b" else f"dtype {arr.dtype}"
+
+
+def _real(name: str, value, accepted: str, ok=lambda v: True):
+    """Return ``value`` if it is a real number (not a bool) that is finite and satisfies ``ok``.
+
+    ``TypeError`` for any other type, ``ValueError`` otherwise; both name ``name``, show the value and say
+    what is ``accepted``. A 0-d numeric array counts as its number.
+    """
+    v = value.item() if isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "iuf" else value
+    if isinstance(v, bool | np.bool_) or not isinstance(v, int | float | np.integer | np.floating):
+        raise TypeError(f"{name} must be {accepted}, got {reprlib.repr(value)} of type {type(value).__name__}")
+    try:
+        finite = math.isfinite(v)
+    except OverflowError:  # an int beyond the float range
+        finite = False
+    if not (finite and ok(v)):
+        raise ValueError(f"{name} must be {accepted}, got {reprlib.repr(value)}")
+    return value
+
+
+def _count(name: str, value, accepted: str, ok=lambda v: True) -> int:
+    """``value`` as an ``int`` if it is an integer (not a bool) satisfying ``ok``; else TypeError/ValueError."""
+    if isinstance(value, bool | np.bool_) or not isinstance(value, int | np.integer):
+        raise TypeError(f"{name} must be {accepted}, got {reprlib.repr(value)} of type {type(value).__name__}")
+    if not ok(value):
+        raise ValueError(f"{name} must be {accepted}, got {value!r}")
+    return int(value)
+
+
+def _check_render_mode(render_mode, modes) -> None:
+    if render_mode is None:
+        return
+    if not isinstance(render_mode, str):
+        raise TypeError(f"render_mode must be one of {modes} or None, got {reprlib.repr(render_mode)}")
+    if render_mode not in modes:
+        raise ValueError(f"render_mode must be one of {modes} or None, got {render_mode!r}")
+
+
+def _check_seed(seed, name: str = "seed") -> int | None:
+    """A reset seed: ``None`` or an integer >= 0 (numpy integers are accepted and made ``int``)."""
+    if seed is None:
+        return None
+    return _count(name, seed, "None or an integer >= 0", lambda v: v >= 0)
+
+
+def _check_options(options, known: tuple[str, ...]) -> dict[str, Any]:
+    """Reset options: ``None`` or a mapping whose keys are all in ``known``; returned as a dict."""
+    if options is None:
+        return {}
+    if not isinstance(options, Mapping):
+        raise TypeError(f"options must be a dict with keys from {list(known)} or None, got {reprlib.repr(options)}")
+    unknown = sorted((k for k in options if k not in known), key=repr)
+    if unknown:
+        raise ValueError(f"options: unknown reset option(s) {unknown}; known: {list(known)}")
+    return dict(options)
+
+
+#: field of :class:`CartPoleParams` -> (what is accepted, the test)
+_PARAM_RANGES = {
+    "cart_mass": ("a finite number > 0 (kg)", lambda v: v > 0),
+    "pole_mass": ("a finite number > 0 (kg)", lambda v: v > 0),
+    "pole_length": ("a finite number > 0 (m)", lambda v: v > 0),
+    "friction": ("a finite number >= 0 (N/(m/s))", lambda v: v >= 0),
+    "gravity": ("a finite number >= 0 (m/s^2)", lambda v: v >= 0),
+    "max_force": ("a finite number > 0 (N)", lambda v: v > 0),
+    "dt": ("a finite number > 0 (s)", lambda v: v > 0),
+}
+
+
 @dataclass(frozen=True)
 class CartPoleParams:
     """Physical constants (paper section 5.1).
 
+    Every field is a finite real number (``int``, ``float`` or a numpy scalar; not a ``bool``, else
+    ``TypeError``), in the range given here (else ``ValueError``). Values are stored as given.
+
     Attributes:
-        cart_mass: ``M`` in kg.
-        pole_mass: ``m`` in kg (a uniform rod).
-        pole_length: ``l`` in m (pivot to tip).
-        friction: cart-ground friction coefficient ``b`` in N/(m/s).
-        gravity: ``g`` in m/s^2.
-        max_force: control bound in N: the force is ``max_force * action`` with the action clipped to [-1, 1].
-        dt: control period in s (the force is held constant over it).
+        cart_mass: ``M`` in kg, > 0.
+        pole_mass: ``m`` in kg (a uniform rod), > 0.
+        pole_length: ``l`` in m (pivot to tip), > 0.
+        friction: cart-ground friction coefficient ``b`` in N/(m/s), >= 0.
+        gravity: ``g`` in m/s^2, >= 0.
+        max_force: control bound in N, > 0: the force is ``max_force * action`` with the action clipped to [-1, 1].
+        dt: control period in s (the force is held constant over it), > 0.
     """
 
     cart_mass: float = 0.5
@@ -68,6 +154,11 @@ class CartPoleParams:
     gravity: float = 9.82
     max_force: float = 10.0
     dt: float = 0.1
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            accepted, ok = _PARAM_RANGES[f.name]
+            _real(f"CartPoleParams.{f.name}", getattr(self, f.name), accepted, ok)
 
 
 def cartpole_derivatives(state: np.ndarray, force: np.ndarray, p: CartPoleParams) -> np.ndarray:
@@ -158,12 +249,22 @@ def cartpole_spec(p: CartPoleParams = CartPoleParams(), cost_width: float = 0.25
 
 
 def _check_action(action, batch: tuple[int, ...]) -> np.ndarray:
-    """Validate an action array of shape ``batch + (1,)``; return it as float64 of shape ``batch``."""
-    arr = np.asarray(action)
-    if arr.shape != batch + (1,):
-        raise ValueError(f"action must have shape {batch + (1,)}, got {arr.shape}")
-    if not np.issubdtype(arr.dtype, np.number) or np.iscomplexobj(arr):
-        raise ValueError(f"action must be real-valued, got dtype {arr.dtype}")
+    """Validate an action array of shape ``batch + (1,)``; return it as float64 of shape ``batch``.
+
+    Real numbers only (``TypeError`` for bools, strings, complex numbers, objects); ``ValueError`` for a
+    wrong shape or NaN/inf. Clipping to ``[-1, 1]`` is the caller's.
+    """
+    shape = batch + (1,)
+    try:
+        arr = np.asarray(action)
+    except (TypeError, ValueError):  # e.g. a ragged nested list
+        raise ValueError(f"action must be real numbers of shape {shape}, got {reprlib.repr(action)}") from None
+    if arr.dtype.kind not in "iuf" or _contains_bool(action):
+        raise TypeError(
+            f"action must be real numbers (shape {shape}), got {reprlib.repr(action)} ({_kind(action, arr)})"
+        )
+    if arr.shape != shape:
+        raise ValueError(f"action must have shape {shape}, got {arr.shape}")
     arr = arr.astype(np.float64)
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"action must be finite, got {arr.ravel()}")
@@ -184,10 +285,10 @@ class _GoalCartPoleMixin:
     cost_width: float
 
     def _setup(self, params, cost_width, obs_noise_std):
-        if obs_noise_std < 0 or not np.isfinite(obs_noise_std):
-            raise ValueError(f"obs_noise_std must be finite and >= 0, got {obs_noise_std}")
-        if not cost_width > 0:
-            raise ValueError(f"cost_width must be positive, got {cost_width}")
+        if not isinstance(params, CartPoleParams):
+            raise TypeError(f"params must be a CartPoleParams, got {reprlib.repr(params)}")
+        _real("obs_noise_std", obs_noise_std, "a finite number >= 0 (the observation noise std)", lambda v: v >= 0)
+        _real("cost_width", cost_width, "a finite number > 0 (m)", lambda v: v > 0)
         self.params = params
         self.cost_width = float(cost_width)
         self.obs_noise_std = float(obs_noise_std)
@@ -288,7 +389,8 @@ class SPMTCartPoleEnv(_GoalCartPoleMixin, gym.Env):
 
     The action is normalised (Gymnasium's recommendation): the force is ``10 * action`` N. Finite
     actions beyond ``[-1, 1]`` (beyond +-10 N) are clipped to it; NaN/inf or a shape other than ``(1,)``
-    raise ``ValueError``.
+    raise ``ValueError``, non-real values (bools, strings, complex numbers) ``TypeError``. Any real dtype
+    (``float32`` from ``action_space.sample()``, ``float64``, integers) is accepted.
 
     ## Reward
 
@@ -297,9 +399,19 @@ class SPMTCartPoleEnv(_GoalCartPoleMixin, gym.Env):
 
     ## Episode
 
-    Target: ``reset(options={"target": tau})`` with ``tau`` in ``[-1.5, 1.5]`` (else ``ValueError``);
-    otherwise drawn uniformly from that range. Start state ``N(0, 0.1^2 I)``. No termination; the
-    time limit (40 steps = 4 s by default) is set at registration.
+    Target: ``reset(options={"target": tau})`` with ``tau`` a real number (or a 1-element array) in
+    ``[-1.5, 1.5]``; ``None`` or no ``target`` draws it uniformly from that range. ``target`` is the only
+    reset option: another key raises ``ValueError``, as do a NaN or out-of-range target; a bool, a string
+    or a non-dict ``options`` raise ``TypeError``. ``seed`` is ``None`` or an integer >= 0 (a numpy integer
+    too). Start state ``N(0, 0.1^2 I)``. No termination; the time limit (40 steps = 4 s by default) is set
+    at registration.
+
+    ## Arguments
+
+    ``render_mode`` (``None``, ``"human"``, ``"rgb_array"``), ``obs_noise_std`` (finite, >= 0),
+    ``cost_width`` (finite, > 0, m) and ``params`` (a :class:`CartPoleParams`, which checks its own
+    fields). Numbers are real numbers, not bools; a wrong type raises ``TypeError``, a value out of range
+    ``ValueError``.
 
     The learner-facing description (named dimensions, angles, target embedding, cost) is
     :attr:`goal_spec`, a :class:`spmt_rl.spec.GoalEnvSpec`.
@@ -314,10 +426,7 @@ class SPMTCartPoleEnv(_GoalCartPoleMixin, gym.Env):
         cost_width: float = 0.25,
         params: CartPoleParams = CartPoleParams(),
     ):
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}"
-            )
+        _check_render_mode(render_mode, self.metadata["render_modes"])
         self._setup(params, cost_width, obs_noise_std)
         self.observation_space = self._single_observation_space
         self.action_space = self._single_action_space
@@ -327,10 +436,12 @@ class SPMTCartPoleEnv(_GoalCartPoleMixin, gym.Env):
         self._window = None
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        seed = _check_seed(seed)
+        options = _check_options(options, ("target",))
+        target = None if options.get("target") is None else self.goal_spec.check_target(options["target"])
         super().reset(seed=seed)
-        options = options or {}
-        if "target" in options and options["target"] is not None:
-            self.target = float(self.goal_spec.check_target(options["target"])[0])
+        if target is not None:
+            self.target = float(target[0])
         else:
             self.target = float(self.np_random.uniform(-1.5, 1.5))
         spec = self.goal_spec
@@ -400,8 +511,13 @@ class SPMTCartPoleVectorEnv(_GoalCartPoleMixin, VectorEnv):
     same numpy functions, so the two agree to round-off. Truncation after ``max_episode_steps`` and
     autoreset (``NEXT_STEP`` mode) are handled here, as Gymnasium requires of vector entry points.
 
-    ``reset(options={"target": t})`` takes a scalar or a ``(num_envs,)`` array of targets; targets
-    persist over autoresets of that sub-environment only if given (otherwise redrawn, as in the single env).
+    ``reset(seed=...)`` takes ``None``, an integer ``s`` >= 0 (sub-environment ``i`` gets ``s + i``) or a
+    sequence of ``num_envs`` such integers (sub-environment ``i`` gets ``seed[i]``).
+    ``reset(options={"target": t})`` takes a scalar, a ``(1,)``, a ``(num_envs,)`` or a ``(num_envs, 1)``
+    array of real targets, each in ``[-1.5, 1.5]``; targets persist over autoresets of that
+    sub-environment only if given (otherwise redrawn, as in the single env). Actions have shape
+    ``(num_envs, 1)``; the checks are those of :class:`SPMTCartPoleEnv`, plus ``num_envs`` and
+    ``max_episode_steps`` (integers >= 1; ``None`` is the registered 40 steps).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10, "autoreset_mode": AutoresetMode.NEXT_STEP}
@@ -415,12 +531,10 @@ class SPMTCartPoleVectorEnv(_GoalCartPoleMixin, VectorEnv):
         cost_width: float = 0.25,
         params: CartPoleParams = CartPoleParams(),
     ):
-        if int(num_envs) < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}"
-            )
+        num_envs = _count("num_envs", num_envs, "an integer >= 1", lambda v: v >= 1)
+        if max_episode_steps is not None:
+            _count("max_episode_steps", max_episode_steps, "an integer >= 1 or None", lambda v: v >= 1)
+        _check_render_mode(render_mode, self.metadata["render_modes"])
         self._setup(params, cost_width, obs_noise_std)
         self.num_envs = int(num_envs)
         if max_episode_steps is None:  # the registered time limit
@@ -439,24 +553,23 @@ class SPMTCartPoleVectorEnv(_GoalCartPoleMixin, VectorEnv):
         self.prev_done = np.zeros(self.num_envs, dtype=bool)
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
-        super().reset(seed=seed)  # seeds self.np_random (used only to seed unseeded sub-environments)
-        if seed is None:
+        seeds = self._check_seeds(seed)
+        options = _check_options(options, ("target",))
+        target = options.get("target")
+        t = None if target is None else self._check_targets(target)
+        # self.np_random is used only to seed unseeded sub-environments
+        if seeds is None:
+            super().reset()
             seeds = self.np_random.integers(0, 2**63 - 1, size=self.num_envs).tolist()
         elif isinstance(seed, int | np.integer):
-            seeds = [int(seed) + i for i in range(self.num_envs)]
-        else:
-            seeds = [int(s) for s in seed]
-            if len(seeds) != self.num_envs:
-                raise ValueError(f"need {self.num_envs} seeds, got {len(seeds)}")
+            super().reset(seed=seeds[0])
+        else:  # one seed per sub-environment; later unseeded resets draw from all of them
+            super().reset()
+            self.np_random = np.random.Generator(np.random.PCG64(np.random.SeedSequence(seeds)))
         self._rngs = [seeding.np_random(s)[0] for s in seeds]
-        options = options or {}
-        target = options.get("target")
         self.target = np.zeros(self.num_envs)
         self._fixed_target[:] = target is not None
-        if target is not None:
-            t = np.broadcast_to(np.asarray(target, dtype=np.float64), (self.num_envs,)).copy()
-            for ti in t:
-                self.goal_spec.check_target(ti)
+        if t is not None:
             self.target[:] = t
         self.state = np.zeros((self.num_envs, 4))
         self._reset_envs(np.ones(self.num_envs, dtype=bool))
@@ -464,6 +577,52 @@ class SPMTCartPoleVectorEnv(_GoalCartPoleMixin, VectorEnv):
         self.prev_done[:] = False
         obs = self._make_obs()
         return obs, self._info(obs)
+
+    def _check_seeds(self, seed) -> list[int] | None:
+        """The sub-environments' seeds of ``reset(seed=...)`` (``None`` if none were given)."""
+        if seed is None:
+            return None
+        if isinstance(seed, int | np.integer | bool | np.bool_):
+            s = _check_seed(seed)
+            return [s + i for i in range(self.num_envs)]
+        if (
+            isinstance(seed, str | bytes | Mapping)
+            or not hasattr(seed, "__len__")
+            or (isinstance(seed, np.ndarray) and seed.ndim != 1)
+        ):
+            raise TypeError(
+                f"seed must be None, an integer >= 0 or a sequence of {self.num_envs} such integers, "
+                f"got {reprlib.repr(seed)}"
+            )
+        if len(seed) != self.num_envs:
+            raise ValueError(f"seed: need one seed per sub-environment ({self.num_envs}), got {len(seed)}")
+        return [_check_seed(s, f"seed[{i}]") for i, s in enumerate(seed)]
+
+    def _check_targets(self, target) -> np.ndarray:
+        """The ``(num_envs,)`` float64 targets of ``reset(options={"target": ...})``."""
+        n = self.num_envs
+        try:
+            raw = np.asarray(target)
+        except (TypeError, ValueError):
+            raise ValueError(f"target must be a number or {n} numbers, got {reprlib.repr(target)}") from None
+        if raw.dtype.kind not in "iuf" or _contains_bool(target):
+            raise TypeError(f"target must be real numbers, got {reprlib.repr(target)} ({_kind(target, raw)})")
+        if raw.shape not in ((), (1,), (n,), (n, 1)):
+            raise ValueError(
+                f"target must be a scalar or have shape (1,), ({n},) or ({n}, 1) (one per sub-environment), "
+                f"got shape {raw.shape}"
+            )
+        arr = np.asarray(target, dtype=np.float64)
+        t = np.broadcast_to(arr.reshape(n) if arr.ndim == 2 else arr, (n,)).copy()
+        if raw.size == 1:  # one target for all sub-environments
+            self.goal_spec.check_target(t[0])
+            return t
+        for i, ti in enumerate(t):
+            try:
+                self.goal_spec.check_target(ti)
+            except ValueError as e:
+                raise ValueError(f"target[{i}] (sub-environment {i}): {e}") from None
+        return t
 
     def _reset_envs(self, mask: np.ndarray) -> None:
         spec = self.goal_spec

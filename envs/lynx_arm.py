@@ -62,6 +62,10 @@ through the tower; the start spread is the paper's (95 % within a sphere of radi
 
 from __future__ import annotations
 
+import functools
+import math
+import reprlib
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -75,10 +79,97 @@ from spmt_rl.envs.lynx_servos import ServoModel
 from spmt_rl.envs.lynx_vision import BlockVision
 from spmt_rl.spec import GoalEnvSpec
 
-__all__ = ["BLOCK_COLOURS", "SPMTLynxArmEnv"]
+__all__ = ["BLOCK_COLOURS", "SPMTLynxArmEnv", "tower_goal_rule"]
 
 B = kin.BLOCK_SIZE
 CHI2_3DOF_95 = 7.814727903251178  # 95 % quantile of chi^2 with 3 degrees of freedom
+
+
+def tower_goal_rule(target: np.ndarray, tower_position: tuple[float, float], max_blocks: int) -> str | None:
+    """The arm's target rule: ``None`` if ``target`` `(3,)` is the goal of a tower, else why it is not.
+
+    The goal of a tower of ``k`` blocks (``1 <= k <= max_blocks``) at ``tower_position`` ``(x, y)`` is
+    ``(x, y, (k + 0.5) b)``, to 1e-6 m. It is the env's :attr:`~spmt_rl.spec.GoalEnvSpec.target_rule`
+    (bound to its tower by :func:`functools.partial`), so ``goal_spec.check_target`` and ``reset`` apply
+    the same rule.
+    """
+    t = np.asarray(target, dtype=np.float64)
+    k = int(round(t[2] / B - 0.5))
+    goal = np.array([*tower_position, (k + 0.5) * B])
+    if 1 <= k <= max_blocks and np.abs(t - goal).max() <= 1e-6:
+        return None
+    goals = [round((j + 0.5) * B, 4) for j in range(1, max_blocks + 1)]
+    return f"target {t.tolist()} is not a tower goal: (x, y) = {list(tower_position)}, z in {goals}"
+
+
+# ----------------------------------------------------------------------------- argument checks
+def _contains_bool(value) -> bool:
+    """Whether ``value`` is a bool or a (nested) list/tuple holding one (numpy would turn it into 1.0)."""
+    return isinstance(value, bool | np.bool_) or (
+        isinstance(value, list | tuple) and any(_contains_bool(v) for v in value)
+    )
+
+
+def _kind(value, arr: np.ndarray) -> str:
+    """What a rejected non-real value is, for a message: a bool or its dtype."""
+    return "booleans are not numbers here" if _contains_bool(value) or arr.dtype.kind == "b" else f"dtype {arr.dtype}"
+
+
+def _real(name: str, value, accepted: str, ok=lambda v: True):
+    """Return ``value`` if it is a finite real number (not a bool) with ``ok(value)``; else TypeError/ValueError."""
+    v = value.item() if isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "iuf" else value
+    if isinstance(v, bool | np.bool_) or not isinstance(v, int | float | np.integer | np.floating):
+        raise TypeError(f"{name} must be {accepted}, got {reprlib.repr(value)} of type {type(value).__name__}")
+    try:
+        finite = math.isfinite(v)
+    except OverflowError:  # an int beyond the float range
+        finite = False
+    if not (finite and ok(v)):
+        raise ValueError(f"{name} must be {accepted}, got {reprlib.repr(value)}")
+    return value
+
+
+def _count(name: str, value, accepted: str, ok=lambda v: True) -> int:
+    """``value`` as an ``int`` if it is an integer (not a bool) with ``ok(value)``; else TypeError/ValueError."""
+    if isinstance(value, bool | np.bool_) or not isinstance(value, int | np.integer):
+        raise TypeError(f"{name} must be {accepted}, got {reprlib.repr(value)} of type {type(value).__name__}")
+    if not ok(value):
+        raise ValueError(f"{name} must be {accepted}, got {value!r}")
+    return int(value)
+
+
+def _flag(name: str, value) -> bool:
+    """A switch: ``True`` or ``False`` (a numpy bool too); anything else is a ``TypeError``."""
+    if not isinstance(value, bool | np.bool_):
+        raise TypeError(f"{name} must be True or False, got {reprlib.repr(value)} of type {type(value).__name__}")
+    return bool(value)
+
+
+def _choice(name: str, value, choices: tuple, allow_none: bool = False) -> None:
+    """``value`` must be one of the strings ``choices`` (or ``None`` where allowed)."""
+    if value is None and allow_none:
+        return
+    accepted = f"one of {list(choices)}" + (" or None" if allow_none else "")
+    if not isinstance(value, str):
+        raise TypeError(f"{name} must be {accepted}, got {reprlib.repr(value)}")
+    if value not in choices:
+        raise ValueError(f"{name} must be {accepted}, got {value!r}")
+
+
+def _point(name: str, value, n: int, accepted: str) -> np.ndarray:
+    """``n`` finite real numbers as a float64 `(n,)` array (any shape with ``n`` elements)."""
+    try:
+        raw = np.asarray(value)
+    except (TypeError, ValueError):  # e.g. a ragged nested list
+        raise ValueError(f"{name} must be {accepted}, got {reprlib.repr(value)}") from None
+    if raw.dtype.kind not in "iuf" or _contains_bool(value):
+        raise TypeError(f"{name} must be {accepted} (real numbers), got {reprlib.repr(value)} ({_kind(value, raw)})")
+    if raw.size != n:
+        raise ValueError(f"{name} must be {accepted}, got {raw.size} number(s): {reprlib.repr(value)}")
+    arr = np.array(value, dtype=np.float64).reshape(n)  # a copy: the caller's array may change
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be {accepted} and finite, got {arr.tolist()}")
+    return arr
 
 
 class SPMTLynxArmEnv(gym.Env):
@@ -104,7 +195,8 @@ class SPMTLynxArmEnv(gym.Env):
     | 2     | elbow    | `1500 + 600 u_2` | 90 deg (forearm level)  | +54 deg (bending down)     |
     | 3     | wrist    | `1500 + 600 u_3` | 90 deg (gripper down)   | +54 deg (bending further)  |
 
-    Out-of-range actions are clipped to ``[-1, 1]``; NaN/inf or a wrong shape raise ``ValueError``.
+    Out-of-range finite actions are clipped to ``[-1, 1]``; NaN/inf or a wrong shape raise ``ValueError``,
+    non-real values (bools, strings, complex numbers) ``TypeError``. Any real dtype is accepted.
 
     ## Reward
 
@@ -136,11 +228,20 @@ class SPMTLynxArmEnv(gym.Env):
 
     ## Arguments
 
-    ``render_mode`` (``"human"``, ``"rgb_array"``, ``"depth_array"``), ``renderer`` (``"tiny"``,
-    ``"egl"``, ``"auto"``: EGL if it loads, else tiny), ``release_time`` (s, ``None`` never),
-    ``settle_time``, ``move_duration``, ``servo_noise`` (calibration errors, backlash and jitter;
-    False gives ideal servos), ``depth_noise`` (False: exact depth), ``cost_width``, ``max_blocks``,
-    ``tower_position``, ``start_position``.
+    ``render_mode`` (``"human"``, ``"rgb_array"``, ``"depth_array"`` or ``None``), ``renderer`` (``"tiny"``,
+    ``"egl"``, ``"auto"``: EGL if it loads, else tiny), ``release_time`` (s, finite and > 0; ``None`` never
+    releases), ``settle_time`` (s, finite, >= 0), ``move_duration`` (s, in ``(0, 0.5]``), ``servo_noise``
+    (``True``/``False``: calibration errors, backlash and jitter; False gives ideal servos), ``depth_noise``
+    (``True``/``False``; False: exact depth), ``cost_width`` (m, finite, > 0), ``max_blocks`` (an integer
+    in ``[1, 5]``), ``tower_position`` (2 finite numbers, m; every goal height must be in reach) and
+    ``start_position`` (3 finite numbers, m; in reach and at least ``b / 2`` above the table). Numbers
+    are real numbers and switches are bools (a numpy scalar of the same kind too): a wrong type raises
+    ``TypeError``, a value out of range ``ValueError``.
+
+    ``reset`` takes ``seed`` (``None`` or an integer >= 0) and ``options``, a dict with the keys
+    ``n_blocks`` (an integer in ``[1, max_blocks]``) and ``target`` (a tower goal, see
+    :func:`tower_goal_rule`), both optional; another key raises ``ValueError``. ``goal_spec.check_target``
+    applies the same tower-goal rule, so a learner's targets are checked before its first rollout.
 
     ## Parts
 
@@ -167,31 +268,31 @@ class SPMTLynxArmEnv(gym.Env):
         tower_position=(0.15, -0.06),
         start_position=(0.10, 0.08, 0.27),
     ):
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+        _choice("render_mode", render_mode, tuple(self.metadata["render_modes"]), allow_none=True)
+        _choice("renderer", renderer, ("tiny", "egl", "auto"))
+        if release_time is not None:
+            _real("release_time", release_time, "a finite number > 0 (s) or None (never release)", lambda v: v > 0)
+        _real("settle_time", settle_time, "a finite number >= 0 (s)", lambda v: v >= 0)
+        _real("move_duration", move_duration, f"a number in (0, {self.DT}] (s)", lambda v: 0 < v <= self.DT)
+        _flag("servo_noise", servo_noise)
+        _flag("depth_noise", depth_noise)
+        _real("cost_width", cost_width, "a finite number > 0 (m)", lambda v: v > 0)
+        n_max = len(BLOCK_COLOURS) - 1
+        _count("max_blocks", max_blocks, f"an integer in [1, {n_max}]", lambda v: 1 <= v <= n_max)
+        tower_position = _point("tower_position", tower_position, 2, "2 numbers (x, y) in m")
+        start_position = _point("start_position", start_position, 3, "3 numbers (x, y, z) in m")
+        if not start_position[2] >= B / 2:
             raise ValueError(
-                f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}"
-            )
-        if renderer not in ("tiny", "egl", "auto"):
-            raise ValueError(f"renderer must be 'tiny', 'egl' or 'auto', got {renderer!r}")
-        if release_time is not None and not release_time > 0:
-            raise ValueError(f"release_time must be positive or None, got {release_time}")
-        if not 0 < move_duration <= self.DT:
-            raise ValueError(f"move_duration must be in (0, {self.DT}], got {move_duration}")
-        if not settle_time >= 0:
-            raise ValueError(f"settle_time must be >= 0, got {settle_time}")
-        if not cost_width > 0:
-            raise ValueError(f"cost_width must be positive, got {cost_width}")
-        if not (isinstance(max_blocks, (int, np.integer)) and 1 <= max_blocks <= len(BLOCK_COLOURS) - 1):
-            raise ValueError(
-                f"max_blocks must be an integer in [1, {len(BLOCK_COLOURS) - 1}], got {max_blocks}"
+                f"start_position {start_position.tolist()}: the block's centre must be at least b/2 = {B / 2} m "
+                f"above the table (z >= {B / 2})"
             )
         self.render_mode = render_mode
         self.release_time = None if release_time is None else float(release_time)
         self.settle_time = float(settle_time)
         self.cost_width = float(cost_width)
         self.max_blocks = int(max_blocks)
-        self.tower_position = np.asarray(tower_position, dtype=np.float64).reshape(2)
-        self.start_position = np.asarray(start_position, dtype=np.float64).reshape(3)
+        self.tower_position = tower_position
+        self.start_position = start_position
         self.start_cov = (B**2 / CHI2_3DOF_95) * np.eye(3)
         if kin.holding_configuration(self.start_position) is None:
             raise ValueError(f"start_position {self.start_position.tolist()} is out of the arm's reach")
@@ -222,6 +323,11 @@ class SPMTLynxArmEnv(gym.Env):
             start_cov=self.start_cov,
             target_low=np.r_[self.tower_position, 1.5 * B],
             target_high=np.r_[self.tower_position, (self.max_blocks + 0.5) * B],
+            target_rule=functools.partial(
+                tower_goal_rule,
+                tower_position=tuple(float(v) for v in self.tower_position),
+                max_blocks=self.max_blocks,
+            ),
         )
 
         self.vision = BlockVision(workspace=(lo, hi), depth_noise=depth_noise)
@@ -338,39 +444,38 @@ class SPMTLynxArmEnv(gym.Env):
         return info
 
     def _n_blocks_for_target(self, target) -> int:
-        """The tower height whose goal is ``target`` `(3,)` (``ValueError`` if it is no tower's goal)."""
+        """The tower height whose goal is ``target`` `(3,)`; the spec's check (its tower-goal rule) raises otherwise."""
         t = self.goal_spec.check_target(target)
-        k = int(round(t[2] / B - 0.5))
-        goal = np.array([*self.tower_position, (k + 0.5) * B])
-        if not 1 <= k <= self.max_blocks or np.abs(t - goal).max() > 1e-6:
-            goals = [round((j + 0.5) * B, 4) for j in range(1, self.max_blocks + 1)]
-            raise ValueError(
-                f"target {t.tolist()} is not a tower goal: (x, y) = {list(self.tower_position)}, z in {goals}"
-            )
-        return k
+        return int(round(t[2] / B - 0.5))
 
     # ------------------------------------------------------------------ Gymnasium API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if self._client is None:
             raise RuntimeError("the environment is closed")
-        super().reset(seed=seed)
-        options = {} if options is None else dict(options)
-        unknown = set(options) - {"n_blocks", "target"}
+        if seed is not None:
+            seed = _count("seed", seed, "None or an integer >= 0", lambda v: v >= 0)
+        if options is None:
+            options = {}
+        elif not isinstance(options, Mapping):
+            raise TypeError(
+                f"options must be a dict with keys 'n_blocks', 'target' or None, got {reprlib.repr(options)}"
+            )
+        unknown = sorted((key for key in options if key not in ("n_blocks", "target")), key=repr)
         if unknown:
-            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; known: ['n_blocks', 'target']")
+            raise ValueError(f"options: unknown reset option(s) {unknown}; known: ['n_blocks', 'target']")
         k = options.get("n_blocks")
+        if k is not None:
+            n = self.max_blocks
+            accepted = f"an integer in [1, {n}] (the tower height; the gripper holds block n_blocks + 1)"
+            k = _count("n_blocks", k, accepted, lambda v: 1 <= v <= n)
         if options.get("target") is not None:  # the learners' convention: a goal position selects the tower
             k_t = self._n_blocks_for_target(options["target"])
             if k is not None and k != k_t:
                 raise ValueError(f"target {options['target']} is the goal of n_blocks={k_t}, not {k}")
             k = k_t
+        super().reset(seed=seed)
         if k is None:
             k = int(self.np_random.integers(1, self.max_blocks + 1))
-        elif isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= self.max_blocks:
-            raise ValueError(
-                f"n_blocks (the tower height; the gripper holds block n_blocks + 1) must be an integer in "
-                f"[1, {self.max_blocks}], got {k!r}"
-            )
         self._n_blocks = int(k)
         self.servos.calibrate(self.np_random)
         self._build_scene(self._sample_start(self.np_random))
@@ -400,9 +505,15 @@ class SPMTLynxArmEnv(gym.Env):
 
     def _check_action(self, action) -> np.ndarray:
         try:
-            a = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"action must be a numeric array of shape (4,), got {action!r}") from e
+            raw = np.asarray(action)
+        except (TypeError, ValueError):  # e.g. a ragged nested list
+            raise ValueError(f"action must be a numeric array of shape (4,), got {reprlib.repr(action)}") from None
+        if raw.dtype.kind not in "iuf" or _contains_bool(action):
+            raise TypeError(
+                f"action must be a numeric array of shape (4,) (real numbers), got {reprlib.repr(action)} "
+                f"({_kind(action, raw)})"
+            )
+        a = np.asarray(action, dtype=np.float64)
         if a.shape != (4,):
             raise ValueError(
                 f"action must have shape (4,) (base, shoulder, elbow, wrist), got shape {a.shape}"

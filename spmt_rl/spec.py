@@ -21,6 +21,7 @@ Conventions
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,6 +60,11 @@ class GoalEnvSpec:
         start_cov: ``(D, D)`` covariance of the start-state distribution.
         target_low: ``(T,)`` lower end of the admissible target range.
         target_high: ``(T,)`` upper end of the admissible target range.
+        target_rule: the env's own rule for targets within that range, or ``None`` (every target in the
+            box is admissible): called by :meth:`check_target` with a finite, in-range float64 ``(T,)``
+            target, it returns ``None`` if the env accepts it, else an error message naming ``target``.
+            A module-level function (or a :func:`functools.partial` of one), so that the spec stays
+            picklable; the arm's is :func:`spmt_rl.envs.lynx_arm.tower_goal_rule` (targets are tower goals).
     """
 
     state_names: tuple[str, ...]
@@ -76,6 +82,7 @@ class GoalEnvSpec:
     start_cov: np.ndarray
     target_low: np.ndarray
     target_high: np.ndarray
+    target_rule: Callable[[np.ndarray], str | None] | None = None
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -103,16 +110,18 @@ class GoalEnvSpec:
         if not np.allclose(W, W.T) or np.linalg.eigvalsh(W).min() < -1e-10 * max(1.0, np.abs(W).max()):
             raise ValueError("GoalEnvSpec.cost_weight must be symmetric positive semi-definite")
         set_(self, "cost_weight", W)
-        if not self.cost_width > 0:
-            raise ValueError(f"GoalEnvSpec.cost_width must be positive, got {self.cost_width}")
-        if not self.dt > 0:
-            raise ValueError(f"GoalEnvSpec.dt must be positive, got {self.dt}")
+        if not (self.cost_width > 0 and np.isfinite(self.cost_width)):
+            raise ValueError(f"GoalEnvSpec.cost_width must be finite and positive, got {self.cost_width}")
+        if not (self.dt > 0 and np.isfinite(self.dt)):
+            raise ValueError(f"GoalEnvSpec.dt must be finite and positive, got {self.dt}")
         set_(self, "start_mean", _frozen(self.start_mean, (D,), "start_mean"))
         set_(self, "start_cov", _frozen(self.start_cov, (D, D), "start_cov"))
         set_(self, "target_low", _frozen(self.target_low, (T,), "target_low"))
         set_(self, "target_high", _frozen(self.target_high, (T,), "target_high"))
         if np.any(self.target_low > self.target_high):
             raise ValueError("GoalEnvSpec.target_low must not exceed target_high")
+        if self.target_rule is not None and not callable(self.target_rule):
+            raise TypeError(f"GoalEnvSpec.target_rule must be callable or None, got {self.target_rule!r}")
 
     # ----------------------------------------------------------------- sizes and indices
     @property
@@ -185,19 +194,44 @@ class GoalEnvSpec:
         return 1.0 - np.exp(-0.5 * quad / self.cost_width**2)
 
     def check_target(self, target) -> np.ndarray:
-        """Validate a target (finite, right size, in range); return it as a float64 ``(T,)`` array."""
+        """Validate a target; return it as a float64 ``(T,)`` array.
+
+        A target is ``T`` real numbers (a scalar where ``T = 1``): booleans, strings, complex numbers and
+        other objects raise ``TypeError``. It must have ``T`` elements, be finite, lie in
+        ``[target_low, target_high]`` and, where the env sets one, pass its :attr:`target_rule`; else
+        ``ValueError``.
+        """
+
+        def has_bool(v) -> bool:  # numpy would silently turn True into 1.0 inside a list
+            return isinstance(v, bool | np.bool_) or (isinstance(v, list | tuple) and any(has_bool(e) for e in v))
+
+        expected = f"{self.target_dim} real number(s) {self.target_names}"
+        try:
+            raw = np.asarray(target)
+        except TypeError:
+            raise TypeError(f"target must be {expected}, got {target!r}") from None
+        except ValueError:  # e.g. a ragged nested list
+            raise ValueError(f"target must be {expected}, got {target!r}") from None
+        if raw.dtype.kind not in "iuf" or has_bool(target):
+            boolean = raw.dtype.kind == "b" or has_bool(target)
+            what = "booleans are not numbers here" if boolean else f"dtype {raw.dtype}"
+            raise TypeError(f"target must be {expected}, got {target!r} ({what})")
         arr = np.atleast_1d(np.asarray(target, dtype=np.float64))
         if arr.shape != (self.target_dim,):
             raise ValueError(
                 f"target must have {self.target_dim} element(s) {self.target_names}, got shape {arr.shape}"
             )
         if not np.all(np.isfinite(arr)):
-            raise ValueError(f"target must be finite, got {arr}")
+            raise ValueError(f"target must be finite, got {arr.tolist()}")
         if np.any(arr < self.target_low) or np.any(arr > self.target_high):
             raise ValueError(
                 f"target {arr.tolist()} outside the admissible range "
                 f"[{self.target_low.tolist()}, {self.target_high.tolist()}]"
             )
+        if self.target_rule is not None:
+            error = self.target_rule(arr.copy())
+            if error is not None:
+                raise ValueError(error)
         return arr
 
     def check_target_cov(self, target_cov) -> np.ndarray:

@@ -52,7 +52,9 @@ CONFIG_CASES = [
     (dict(training_targets=[2.0]), ValueError, r"training_targets\[0\]"),
     (dict(training_targets=[0.0, 1.7]), ValueError, r"training_targets\[1\]"),
     (dict(training_targets=[[0.0, 1.0]]), ValueError, "training_targets"),
-    (dict(training_targets=["a"]), ValueError, "training_targets"),
+    (dict(training_targets=["a"]), TypeError, r"training_targets\[0\]"),
+    (dict(training_targets=["0.5"]), TypeError, r"training_targets\[0\]"),
+    (dict(training_targets=[True]), TypeError, r"training_targets\[0\]"),
     (dict(training_targets=[float("nan")]), ValueError, "training_targets"),
     (dict(momentum=0.9), TypeError, "momentum"),
 ]

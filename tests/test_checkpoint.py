@@ -61,6 +61,31 @@ def test_interrupted_learn_resumes_exactly(small_agent, tmp_path):
             np.testing.assert_array_equal(r1[k], r2[k])
 
 
+@pytest.mark.parametrize("event", ["model_fit", "search_step", "policy_search"])
+def test_a_learn_killed_inside_a_trial_resumes_exactly(small_agent, tmp_path, event):
+    """Killed during trial 2 (after its model fit, in the middle of its search, or after the search), the run
+    resumes from the checkpoint of trial 1 and ends as the uninterrupted run does, policy and generators
+    included; the previous checkpoint is kept beside it."""
+    full = small_agent(tmp_path / "full", policy_restarts=1).learn(n_trials=4)
+
+    def killer(agent, ev, info):
+        if ev == event and len(agent.history) == 2 and (ev != "search_step" or info["iteration"] >= 1):
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        small_agent(tmp_path / "cut", policy_restarts=1).learn(n_trials=4, callback=killer)
+    assert (tmp_path / "cut" / "checkpoint.prev.pt").exists()
+    resumed = SPMTPILCO.load(tmp_path / "cut" / "checkpoint.pt", gym.make("SPMTCartPole-v0"),
+                             log_dir=tmp_path / "cut", progress=False).learn(n_trials=4)  # fmt: skip
+    for r1, r2 in zip(full.rollouts, resumed.rollouts, strict=True):
+        for k in r1:
+            np.testing.assert_array_equal(r1[k], r2[k])
+    for p1, p2 in zip(full.policy.parameters(), resumed.policy.parameters(), strict=True):
+        assert torch.equal(p1, p2)
+    assert torch.equal(full.generator.get_state(), resumed.generator.get_state())
+    assert full.np_rng.bit_generator.state == resumed.np_rng.bit_generator.state
+
+
 def test_corrupt_checkpoint_raises(tmp_path):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")

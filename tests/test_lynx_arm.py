@@ -186,12 +186,16 @@ def test_bad_inputs_raise(env):
         (np.array([0, np.inf, 0, 0]), "finite"),
         (np.zeros(3), "shape"),
         (np.zeros((1, 4)), "shape"),
-        ("up", "numeric|shape"),
     ]:
         with pytest.raises(ValueError, match=match):
             env.step(bad)
-    for k in (0, 6, 2.5, "3", True, -1):
+    with pytest.raises(TypeError, match="numeric"):  # not a number at all: a type error
+        env.step("up")
+    for k in (0, 6, -1):
         with pytest.raises(ValueError, match=r"\[1, 5\]"):
+            env.reset(options={"n_blocks": k})
+    for k in (2.5, "3", True):  # not an integer: a type error
+        with pytest.raises(TypeError, match=r"\[1, 5\]"):
             env.reset(options={"n_blocks": k})
     with pytest.raises(ValueError, match="unknown reset option"):
         env.reset(options={"nblocks": 2})

@@ -1,5 +1,7 @@
 """The env spec (``GoalEnvSpec``): field checks, immutability, target and target-covariance checks."""
 
+import pickle
+
 import numpy as np
 import pytest
 
@@ -23,6 +25,8 @@ def _spec_kwargs(**over):
         (dict(target_embedding=np.zeros((3, 1))), "target_embedding"),
         (dict(cost_weight=-np.eye(6)), "positive semi-definite"),
         (dict(cost_width=0.0), "cost_width"),
+        (dict(cost_width=np.inf), "cost_width"),
+        (dict(dt=np.inf), "dt"),
         (dict(start_cov=np.full((4, 4), np.nan)), "finite"),
         (dict(target_low=[2.0]), "target_low"),
     ],
@@ -30,6 +34,35 @@ def _spec_kwargs(**over):
 def test_spec_rejects_bad_fields(over, match):
     with pytest.raises(ValueError, match=match):
         GoalEnvSpec(**_spec_kwargs(**over))
+
+
+def test_spec_rejects_a_target_rule_that_is_not_callable():
+    with pytest.raises(TypeError, match="target_rule"):
+        GoalEnvSpec(**_spec_kwargs(target_rule="positive"))
+
+
+def positive_only(target):
+    """A module-level target rule (so the spec stays picklable): cart positions >= 0 only."""
+    return None if target[0] >= 0 else f"target {target.tolist()} must be >= 0 here"
+
+
+def test_check_target_applies_the_env_rule_after_the_box_and_pickles():
+    spec = GoalEnvSpec(**_spec_kwargs(target_rule=positive_only))
+    np.testing.assert_array_equal(spec.check_target(0.5), [0.5])
+    with pytest.raises(ValueError, match="must be >= 0 here"):
+        spec.check_target(-0.5)
+    with pytest.raises(ValueError, match="admissible range"):  # the box first
+        spec.check_target(-2.0)
+    copy = pickle.loads(pickle.dumps(spec))
+    with pytest.raises(ValueError, match="must be >= 0 here"):
+        copy.check_target(-0.5)
+    assert cartpole_spec().target_rule is None
+
+
+@pytest.mark.parametrize("target", ["0.5", True, np.True_, [True], 0.5 + 0j, None, object()])
+def test_check_target_rejects_non_numbers_with_a_type_error(target):
+    with pytest.raises(TypeError, match="target"):
+        cartpole_spec().check_target(target)
 
 
 def test_spec_is_immutable_and_validates_targets():

@@ -73,7 +73,8 @@ def test_skipped_restarts_leave_a_run_as_if_they_had_lost(small_agent):
     assert len(objs) == 3 and all(r[1] > r[0] for r in objs)  # the restarts lost
     assert "policy_restart_objectives" in cut.history[1]
     assert all("policy_restart_objectives" not in h for h in cut.history[2:])
-    assert sum(h["policy_evaluations"] for h in cut.history[2:]) < sum(h["policy_evaluations"] for h in full.history[2:])
+    evaluations = [sum(h["policy_evaluations"] for h in a.history[2:]) for a in (cut, full)]
+    assert evaluations[0] < evaluations[1]
     for r1, r2 in zip(full.rollouts, cut.rollouts, strict=True):
         for k in r1:
             np.testing.assert_array_equal(r1[k], r2[k])
