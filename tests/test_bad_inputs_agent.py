@@ -245,3 +245,12 @@ def test_command_line_user_errors_are_one_line(tmp_path, capsys):
     assert main(["report", str(tmp_path / "nothing")]) == 2
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 2 and "preset.json" in err[0] and "results.json" in err[1]
+
+
+def test_an_arm_target_that_is_no_tower_goal_fails_when_the_agent_is_made():
+    env = gym.make("SPMTLynxArm-v0")
+    try:
+        with pytest.raises(ValueError, match=r"training_targets\[1\]"):
+            SPMTPILCO(env, [[0.15, -0.06, 0.0645], [0.15, -0.06, 0.05]], policy="affine", progress=False)
+    finally:
+        env.close()
