@@ -56,6 +56,8 @@ def train(preset: str, run_dir: Path, trials: int | None = None, seed: int = 0, 
     p = _preset(preset)
     run_dir = Path(run_dir)
     trials = p.trials if trials is None else trials
+    if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
+        raise ValueError(f"trials must be a positive integer, got {trials!r}")
     try:
         config = replace(p.agent, seed=seed, **overrides)
     except TypeError:
@@ -98,6 +100,8 @@ def _claim(run_dir: Path, preset: str, p: Preset, seed: int, overrides: dict) ->
     if diff:
         raise ValueError(f"{run_dir} holds a run made with " + ", ".join(diff)
                          + "; resume it with its own settings, or choose another --run-dir")
+
+
 def _sub_run(run_dir: Path, tau) -> Path:
     return run_dir / f"target{float(np.asarray(tau).reshape(-1)[0]):+.2f}"
 
