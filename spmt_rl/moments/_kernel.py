@@ -23,15 +23,58 @@ incoming gradients ``g1``, ``g2`` (scalars per pair and batch element), so the f
 them while ``Q`` is at hand (``O(K B N D)`` memory) and the backward is ``O(K B N D)`` work. Only the
 gradient with respect to ``inv_kernel`` (``sum_batch g2 * Q_aa``, an ``N x N`` object itself)
 recomputes ``Q_aa``, one diagonal pair at a time.
+
+Two implementations of the forward, with the same outputs (the same layout and padding of the saved
+products, so one backward serves both):
+
+* **C++** (``_exp_pair.cpp``, CPU float64, ``D + 1 <= 16``): per ``(pair, batch element)`` unit, ``Q`` is
+  formed in tiles of 8 rows x 128 columns that stay in L1 while every product they contribute to
+  (``out1``, ``out2`` and the backward's products) is accumulated, so no ``N x N`` matrix goes to memory;
+  a vectorised ``exp2`` of its own (table of ``2^(j/16)`` and a degree-6 polynomial, about 1 ulp, the
+  scalar ``exp2`` outside ``|y| <= 1020``), FMA loops, and for ``symmetric_diagonal`` only the upper
+  triangle of tiles of the diagonal pairs (their transposes stand in for the lower one). Units run in
+  parallel over torch's intra-op threads (``torch.set_num_threads``); each is computed whole by one
+  thread, so the results are bitwise the same for any thread count. They agree with the torch forward to
+  rounding (about ``1e-15`` relative), not bitwise.
+* **torch** (:func:`_forward_torch`): blocks of pairs through ``bmm`` and ``exp2_``; used for anything else
+  (other devices and dtypes) and whenever the C++ one is unavailable.
+
+The C++ forward is compiled on first use (never at import) with ``torch.utils.cpp_extension.load``,
+flags :data:`_CFLAGS` (``-O3 -march=native -ffp-contract=fast -fopenmp``), into torch's extension
+directory (``$TORCH_EXTENSIONS_DIR``, by default ``~/.cache/torch_extensions``) under a name that hashes
+the CPU's flags and the torch version, so a cache shared between machines never serves another CPU's
+build; later processes load the cached library. It needs a C++ compiler and ``ninja`` (the ``fast``
+extra: ``pip install spmt-rl[fast]``). If either is missing or the build fails, one warning is logged
+and the torch forward runs; ``SPMT_RL_NO_EXTENSION=1`` in the environment selects the torch forward
+without trying (read at every call). :func:`extension_available` says which is in use.
 """
 
 from __future__ import annotations
+
+import contextlib
+import hashlib
+import logging
+import os
+import platform
+import shutil
+import threading
+from pathlib import Path
 
 import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
 Pairs = tuple[tuple[int, int], ...]
+
+_log = logging.getLogger(__name__)
+
+# The C++ forward (see the module docstring): its source, compiler flags and the environment switch.
+_SOURCE = Path(__file__).with_name("_exp_pair.cpp")
+_CFLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fopenmp"]
+NO_EXTENSION_ENV = "SPMT_RL_NO_EXTENSION"
+_MAX_COLUMNS = 16  # the largest D + 1 the C++ forward is compiled for
+_ext_lock = threading.Lock()
+_ext: dict = {}  # "op": the C++ forward, or None once its build failed
 
 # The N x N matrices of as many output pairs as fit in this many bytes are formed at once.
 _BLOCK_BYTES = 8 * 2**20
@@ -43,6 +86,75 @@ _BLOCK_BYTES = 8 * 2**20
 # |x| 2^-53 at exponent x) is of the order of the GEMM's own rounding of the exponent, so the result is as
 # exact as the plain exp of the same GEMM.
 LOG2E = 1.4426950408889634
+
+
+def extension_available() -> bool:
+    """Whether :class:`ExpPairContract` runs its forward in C++ (building the extension on the first call).
+
+    False when ``SPMT_RL_NO_EXTENSION=1`` is set or the build is impossible or failed (then the pure-torch
+    forward runs; a warning was logged once).
+    """
+    return _extension() is not None
+
+
+def _extension():
+    """The C++ forward ``torch.ops.spmt_rl_exp_pair.forward``, or None (disabled, or unavailable)."""
+    if os.environ.get(NO_EXTENSION_ENV) == "1":
+        return None
+    if "op" not in _ext:
+        with _ext_lock:
+            if "op" not in _ext:
+                _ext["op"] = _build_extension()
+    return _ext["op"]
+
+
+def _build_extension():
+    """JIT-compiles and loads ``_exp_pair.cpp`` (cached in torch's extension directory); None on failure."""
+    try:
+        from torch.utils import cpp_extension
+
+        with _ninja_on_path():
+            cpp_extension.load(name=_extension_name(), sources=[str(_SOURCE)], extra_cflags=_CFLAGS,
+                               extra_ldflags=["-fopenmp"], is_python_module=False)
+        return torch.ops.spmt_rl_exp_pair.forward
+    except Exception as exc:  # noqa: BLE001 - any failure (no compiler, no ninja, build error) means fallback
+        last = (str(exc).strip().splitlines() or [""])[-1]
+        _log.warning("spmt_rl.moments: C++ kernel unavailable, using the torch forward (%s: %s)",
+                     type(exc).__name__, last)
+        return None
+
+
+def _extension_name() -> str:
+    """The build's name: ``-march=native`` binaries are specific to the CPU (and torch), so the name
+    carries a hash of both, and a cache directory shared between machines never serves a foreign one."""
+    flags = ""
+    with contextlib.suppress(OSError):
+        flags = next((ln for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("flags")), "")
+    key = "|".join([torch.__version__, platform.machine(), platform.processor(), flags, " ".join(_CFLAGS)])
+    return "spmt_rl_exp_pair_" + hashlib.sha1(key.encode()).hexdigest()[:12]
+
+
+@contextlib.contextmanager
+def _ninja_on_path():
+    """``PATH`` with the ``ninja`` package's binary directory appended while building, when ``ninja`` is
+    not on ``PATH`` already (an environment's scripts directory need not be)."""
+    old = os.environ.get("PATH", "")
+    try:
+        if shutil.which("ninja") is None:
+            with contextlib.suppress(ImportError):
+                import ninja
+
+                os.environ["PATH"] = old + os.pathsep + ninja.BIN_DIR
+        yield
+    finally:
+        os.environ["PATH"] = old
+
+
+def _extension_fits(p: Tensor, r: Tensor, beta_a: Tensor, beta_b: Tensor, inv_kernel: Tensor | None) -> bool:
+    """Whether the C++ forward takes these inputs: CPU float64, at most ``_MAX_COLUMNS`` columns."""
+    tensors = (p, r, beta_a, beta_b) + ((inv_kernel,) if inv_kernel is not None else ())
+    return (p.shape[-1] <= _MAX_COLUMNS
+            and all(t.device.type == "cpu" and t.dtype == torch.float64 for t in tensors))
 
 
 def pair_order(e: int) -> Pairs:
@@ -70,56 +182,22 @@ class ExpPairContract(torch.autograd.Function):
     one GEMM give both sides' products. ``need_grad`` tells the forward to precompute the backward's
     products (False for pure evaluation).
 
-    The products are formed as ``x^T Q`` (a ``(D, N) x (N, N)`` GEMM), several times faster with CPU
-    BLAS than the equivalent tall-skinny ``Q x``, and saved in that transposed layout.
+    The forward is the C++ one when available, else :func:`_forward_torch` (see the module docstring). The
+    torch forward forms the products as ``x^T Q`` (a ``(D, N) x (N, N)`` GEMM), several times faster with
+    CPU BLAS than the equivalent tall-skinny ``Q x``; both save them in that transposed layout.
     """
 
     @staticmethod
     def forward(ctx, p: Tensor, r: Tensor, beta_a: Tensor, beta_b: Tensor, inv_kernel: Tensor | None, e: int,
                 need_grad: bool, symmetric_diagonal: bool = False):
-        k_pairs, bsz, n, d1 = p.shape
-        d = d1 - 1
-        f = _padded(d + 1)  # rows per block of products: [x, 1] padded with zero columns
-        out1 = p.new_zeros(k_pairs, bsz)
-        out2 = p.new_zeros(e, bsz)
-        # saved for the backward, transposed (columns along the last axis), each (2 f, N), rows D + 1 .. f - 1
-        # of each half zero:
-        #   per pair          uv  = [[beta_b R, beta_b]^T Q^T ; [beta_a P, beta_a]^T Q]
-        #   per diagonal pair uvw = [[R, 1]^T (Q * W)^T ; [P, 1]^T (Q * W)]
-        uv = p.new_empty(k_pairs, bsz, 2 * f, n) if need_grad else None
-        uvw = p.new_empty(e, bsz, 2 * f, n) if need_grad and inv_kernel is not None else None
-        groups = _groups(k_pairs, e, bsz * n * n * p.element_size())
-        # one workspace for every block's Q: a fresh multi-MB tensor per block costs page faults
-        # (first-touch of newly mapped memory) comparable to the block's GEMM
-        work = p.new_empty(max(k1 - k0 for k0, k1, _ in groups), bsz, n, n)
-        for k0, k1, diag in groups:
-            pk, rk = p[k0:k1], r[k0:k1]
-            ones = pk.new_ones(pk.shape[:-1] + (1,))
-            zeros = pk.new_zeros(pk.shape[:-1] + (f - d - 1,))
-            zk = pk.new_zeros(pk.shape[:-1] + (_padded(d + 2) - d - 2,))
-            ba, bb = beta_a[k0:k1, None, :], beta_b[k0:k1, None, :]  # (G, 1, N)
-            r_aug = torch.cat([rk[..., :d], ones, rk[..., d:], zk], -1)  # [R, 1, gamma, 0]
-            q = torch.matmul(torch.cat([pk, ones, zk], -1) * LOG2E, r_aug.mT, out=work[: k1 - k0]).exp2_()
-            with_w = inv_kernel is not None and diag
-            if not need_grad:
-                # row-vector form (x^T Q^T rather than Q x): the fast GEMM shape, as above
-                qb = torch.matmul(bb[:, :, None, :], q.mT)[..., 0, :]  # (G, B, N) = (Q beta_b)^T
-                out1[k0:k1] = (qb * ba).sum(-1)
-                if with_w:
-                    w_rows = inv_kernel[k0:k1].reshape(k1 - k0, 1, n * n)
-                    out2[k0:k1] = torch.matmul(w_rows, q.view(k1 - k0, bsz, n * n).mT)[:, 0]
-                continue
-            r1 = torch.cat([rk[..., :d], ones, zeros], -1)  # [R, 1, 0]
-            p1 = torch.cat([pk[..., :d], ones, zeros], -1)  # [P, 1, 0]
-            sym = diag and symmetric_diagonal
-            prods = _left_products(q, bb[..., None] * r1, ba[..., None] * p1, sym)
-            uv[k0:k1] = prods
-            out1[k0:k1] = (prods[..., d, :] * ba).sum(-1)
-            if with_w:
-                q.mul_(inv_kernel[k0:k1, None])
-                prods_w = _left_products(q, r1, p1, sym)
-                uvw[k0:k1] = prods_w
-                out2[k0:k1] = prods_w[..., d, :].sum(-1)
+        f = _padded(p.shape[-1])  # rows per block of products: [x, 1] padded with zero columns
+        op = _extension() if _extension_fits(p, r, beta_a, beta_b, inv_kernel) else None
+        if op is None:
+            out1, out2, uv, uvw = _forward_torch(p, r, beta_a, beta_b, inv_kernel, e, need_grad, symmetric_diagonal)
+        else:
+            out1, out2, uv, uvw = op(p, r, beta_a, beta_b, inv_kernel, e, need_grad, symmetric_diagonal, f)
+            uv = uv if need_grad else None
+            uvw = uvw if need_grad and inv_kernel is not None else None
         ctx.e, ctx.f = e, f
         ctx.has_w = inv_kernel is not None
         if need_grad:
@@ -148,6 +226,59 @@ class ExpPairContract(torch.autograd.Function):
         if ctx.has_w and ctx.needs_input_grad[4]:
             gw = _inv_kernel_grad(p, r, g2, inv_kernel.shape)
         return gp, gr, gba, gbb, gw, None, None, None
+
+
+def _forward_torch(p: Tensor, r: Tensor, beta_a: Tensor, beta_b: Tensor, inv_kernel: Tensor | None, e: int,
+                   need_grad: bool, symmetric_diagonal: bool) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
+    """The forward in torch operations, a block of pairs at a time: ``(out1 (K, B), out2 (E, B), uv, uvw)``.
+
+    ``uv: (K, B, 2 f, N)`` and ``uvw: (E, B, 2 f, N)`` are the backward's products (None unless ``need_grad``,
+    ``uvw`` also None without ``inv_kernel``), transposed (columns along the last axis), rows ``D + 1 .. f - 1``
+    of each half zero:
+
+    * per pair          ``uv  = [[beta_b R, beta_b]^T Q^T ; [beta_a P, beta_a]^T Q]``
+    * per diagonal pair ``uvw = [[R, 1]^T (Q * W)^T ; [P, 1]^T (Q * W)]``
+    """
+    k_pairs, bsz, n, d1 = p.shape
+    d = d1 - 1
+    f = _padded(d + 1)
+    out1 = p.new_zeros(k_pairs, bsz)
+    out2 = p.new_zeros(e, bsz)
+    uv = p.new_empty(k_pairs, bsz, 2 * f, n) if need_grad else None
+    uvw = p.new_empty(e, bsz, 2 * f, n) if need_grad and inv_kernel is not None else None
+    groups = _groups(k_pairs, e, bsz * n * n * p.element_size())
+    # one workspace for every block's Q: a fresh multi-MB tensor per block costs page faults
+    # (first-touch of newly mapped memory) comparable to the block's GEMM
+    work = p.new_empty(max(k1 - k0 for k0, k1, _ in groups), bsz, n, n)
+    for k0, k1, diag in groups:
+        pk, rk = p[k0:k1], r[k0:k1]
+        ones = pk.new_ones(pk.shape[:-1] + (1,))
+        zeros = pk.new_zeros(pk.shape[:-1] + (f - d - 1,))
+        zk = pk.new_zeros(pk.shape[:-1] + (_padded(d + 2) - d - 2,))
+        ba, bb = beta_a[k0:k1, None, :], beta_b[k0:k1, None, :]  # (G, 1, N)
+        r_aug = torch.cat([rk[..., :d], ones, rk[..., d:], zk], -1)  # [R, 1, gamma, 0]
+        q = torch.matmul(torch.cat([pk, ones, zk], -1) * LOG2E, r_aug.mT, out=work[: k1 - k0]).exp2_()
+        with_w = inv_kernel is not None and diag
+        if not need_grad:
+            # row-vector form (x^T Q^T rather than Q x): the fast GEMM shape, see ExpPairContract
+            qb = torch.matmul(bb[:, :, None, :], q.mT)[..., 0, :]  # (G, B, N) = (Q beta_b)^T
+            out1[k0:k1] = (qb * ba).sum(-1)
+            if with_w:
+                w_rows = inv_kernel[k0:k1].reshape(k1 - k0, 1, n * n)
+                out2[k0:k1] = torch.matmul(w_rows, q.view(k1 - k0, bsz, n * n).mT)[:, 0]
+            continue
+        r1 = torch.cat([rk[..., :d], ones, zeros], -1)  # [R, 1, 0]
+        p1 = torch.cat([pk[..., :d], ones, zeros], -1)  # [P, 1, 0]
+        sym = diag and symmetric_diagonal
+        prods = _left_products(q, bb[..., None] * r1, ba[..., None] * p1, sym)
+        uv[k0:k1] = prods
+        out1[k0:k1] = (prods[..., d, :] * ba).sum(-1)
+        if with_w:
+            q.mul_(inv_kernel[k0:k1, None])
+            prods_w = _left_products(q, r1, p1, sym)
+            uvw[k0:k1] = prods_w
+            out2[k0:k1] = prods_w[..., d, :].sum(-1)
+    return out1, out2, uv, uvw
 
 
 def _padded(columns: int) -> int:
