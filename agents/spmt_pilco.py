@@ -38,6 +38,7 @@ from .callbacks import CheckpointCallback, ProgressCallback, TensorBoardCallback
 from .checkpoint import previous_checkpoint, read_checkpoint, restore_agent, save_checkpoint
 from .policies import SQUASHES, Policy, PolicyFeatures, make_policy
 from .propagation import Propagator, Trajectory
+from .workers import ObjectiveWorkers
 
 __all__ = ["AgentConfig", "SPMTPILCO", "check_config"]
 
@@ -72,6 +73,12 @@ class AgentConfig:
         target_selection: ``"utility"`` (Eq. 25), ``"round_robin"`` or ``"random"``.
         sparse_threshold, num_inducing: when and how the GP goes sparse.
         random_rollouts: rollouts with uniformly random actions before the first policy search.
+        search_workers: processes that share each policy search's objective, the training targets cut
+            into that many chunks (:mod:`spmt_rl.agents.workers`; 1: the agent's process alone). Two on
+            a two-core machine, with ``threads=1``. The result depends on it at rounding level, so it is
+            part of the configuration.
+        threads: torch threads per process, set when :meth:`SPMTPILCO.learn` starts (None: leave torch's
+            setting). Saved with the configuration, so a resumed run computes as the original did.
         extra: free-form notes carried with the run (not used by the agent).
     """
 
@@ -91,6 +98,8 @@ class AgentConfig:
     sparse_threshold: int = 300
     num_inducing: int = 300
     random_rollouts: int = 1
+    search_workers: int = 1
+    threads: int | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -139,8 +148,11 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
         raise ValueError(f"unknown squash {cfg.squash!r}; choose one of {SQUASHES}")
     if cfg.target_selection not in TARGET_STRATEGIES:
         raise ValueError(f"target_selection must be one of {TARGET_STRATEGIES}, got {cfg.target_selection!r}")
-    for name in ("num_basis", "policy_iters", "gp_iters", "sparse_threshold", "num_inducing", "random_rollouts"):
+    for name in ("num_basis", "policy_iters", "gp_iters", "sparse_threshold", "num_inducing", "random_rollouts",
+                 "search_workers"):
         _positive_int(name, getattr(cfg, name))
+    if cfg.threads is not None:
+        _positive_int("threads", cfg.threads)
     if cfg.restart_trials is not None and (isinstance(cfg.restart_trials, bool) or cfg.restart_trials < 0):
         raise ValueError(f"restart_trials must be None or a non-negative integer, got {cfg.restart_trials!r}")
     if isinstance(cfg.seed, bool) or not isinstance(cfg.seed, int | np.integer) or cfg.seed < 0:
@@ -209,6 +221,7 @@ class SPMTPILCO:
         self.last_prediction: dict[str, np.ndarray] | None = None
         self._callbacks: list[Callback] = []
         self._clock = (0, 0.0, 0.0)
+        self._workers: ObjectiveWorkers | None = None  # while learn() runs with search_workers > 1
 
     @classmethod
     def from_config(cls, env, config: AgentConfig, **kwargs) -> SPMTPILCO:
@@ -344,6 +357,16 @@ class SPMTPILCO:
         """
         prop = self._propagator()
         params = [p for p in self.policy.parameters() if p.requires_grad]
+        if self._workers is not None:
+            self._workers.setup(prop, self.spec.start_mean, self.spec.start_cov, self.target_states)
+
+            def loss_fn():
+                return self._workers.objective(params)
+        else:
+
+            def loss_fn():
+                return self.objective(prop)[0]
+
         max_iter = max_iter or self.config.policy_iters
         self._emit("search_start", {"max_iter": max_iter, "label": label})
 
@@ -351,7 +374,7 @@ class SPMTPILCO:
             self._emit("search_step", {"iteration": iteration, "max_iter": max_iter, "objective": best})
 
         res = minimize_lbfgs(
-            params, lambda: self.objective(prop)[0], max_iter=max_iter, tolerance_grad=1e-6,
+            params, loss_fn, max_iter=max_iter, tolerance_grad=1e-6,
             tolerance_change=1e-9, catch=(torch.linalg.LinAlgError,),
             catch_reason="linear algebra failed in the prediction", name="policy search", on_eval=on_eval,
         )  # fmt: skip
@@ -438,10 +461,19 @@ class SPMTPILCO:
         extra = [] if callback is None else list(callback) if isinstance(callback, Sequence) else [callback]
         self._callbacks = self._default_callbacks() + extra
         self._clock = (n_trials, time.perf_counter(), time.perf_counter())  # total, start, last trial's end
+        cfg = self.config
+        if cfg.threads is not None:
+            torch.set_num_threads(cfg.threads)
+        if cfg.search_workers > 1 and len(cfg.training_targets) > 1:
+            self._workers = ObjectiveWorkers(min(cfg.search_workers, len(cfg.training_targets)),
+                                             torch.get_num_threads())
         self._emit("learn_start", {"n_trials": n_trials})
         try:
             self._learn(n_trials)
         finally:
+            if self._workers is not None:
+                self._workers.close()
+                self._workers = None
             self._emit("learn_end", {})
             self._callbacks = []
         return self

@@ -26,7 +26,12 @@ the RBF policy, formed in the forward and, for the GP's ``inv_kernel`` diagonal 
 ``2 N^2 (2 (D + 1))`` products per pair); ``bound_s = n_exp / exp2_rate + n_flop / gemm_rate`` and
 ``x_bound = time / bound_s``.
 
-Usage: ``python benchmarks/bench_propagation.py [--quick] [--repeats R] [--threads T] [--device D] [--json FILE]``.
+With ``--workers W`` the multi-target cases are timed again with the objective split over ``W``
+processes (the agent's ``search_workers``; the training targets shared out, see
+:mod:`spmt_rl.agents.workers`), against the bound shared by ``W`` cores.
+
+Usage: ``python benchmarks/bench_propagation.py [--quick] [--repeats R] [--threads T] [--workers W]
+[--device D] [--json FILE]``.
 """
 
 from __future__ import annotations
@@ -205,6 +210,41 @@ def time_case(case: Case, agent, one_eval, repeats: int, gemm: float, expr: floa
             "x_bound": t / bound}
 
 
+def time_split(cases, prepared, rows, workers: int, repeats: int) -> None:
+    """Time the multi-target cases with :class:`~spmt_rl.agents.workers.ObjectiveWorkers` (``workers``
+    processes of this process's thread count) and add ``split_s``, ``split_speedup`` and ``split_x_bound``
+    (against the bound shared by ``workers`` cores) to their rows."""
+    from spmt_rl.agents.workers import ObjectiveWorkers
+
+    print(f"\nobjective split over {workers} processes of {torch.get_num_threads()} thread(s):")
+    print(f"{'case':<28} {'1 proc s':>8} {f'{workers} proc s':>8} {'speed-up':>8} {'x bound/' + str(workers):>10}")
+    with ObjectiveWorkers(workers, torch.get_num_threads()) as pool:
+        for case, (agent, _, _), r in zip(cases, prepared, rows, strict=True):
+            if case.targets < 2:
+                continue
+            prop = agent._propagator()
+            params = [p for p in agent.policy.parameters() if p.requires_grad]
+            pool.setup(prop, agent.spec.start_mean, agent.spec.start_cov, agent.target_states)
+
+            def one(pool=pool, params=params, agent=agent):
+                agent.policy.zero_grad()
+                loss = pool.objective(params)
+                loss.backward()
+                return loss.item()
+
+            one()  # warm-up
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                one()
+                times.append(time.perf_counter() - t0)
+            t = statistics.median(times)
+            r.update(split_workers=workers, split_s=t, split_speedup=r["time_s"] / t,
+                     split_x_bound=t / (r["bound_s"] / workers))
+            print(f"{case.name:<28} {r['time_s']:>8.3f} {t:>8.3f} {r['split_speedup']:>8.2f} "
+                  f"{r['split_x_bound']:>10.1f}", flush=True)
+
+
 def set_malloc(release: bool) -> None:
     """glibc's allocator for the two phases (Linux; a no-op elsewhere).
 
@@ -231,6 +271,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     ap.add_argument("--device", default="cpu", help="where the agent computes (e.g. cuda; default cpu)")
+    ap.add_argument("--workers", type=int, default=1,
+                    help="also time the multi-target cases with the objective split over this many processes")
     ap.add_argument("--json", default=None, help="also write the results to this file")
     args = ap.parse_args(argv)
     if args.threads:
@@ -260,6 +302,8 @@ def main(argv=None) -> int:
               f"{r['peak_mb']:>8.1f} {r['n_exp'] / 1e6:>8.1f} {r['n_flop'] / 1e9:>7.2f} {r['bound_s']:>8.3f} "
               f"{r['x_bound']:>8.1f}",
               flush=True)
+    if args.workers > 1:
+        time_split(cases, prepared, rows, args.workers, args.repeats)
     base = {(r["n"], r["policy"]): r["time_s"] for r in rows if r["targets"] == 1}
     for r in rows:
         if r["targets"] > 1 and (r["n"], r["policy"]) in base:

@@ -7,7 +7,7 @@ and the evaluation counts. The run directory is kept, so the run can be inspecte
 
 Usage::
 
-    python benchmarks/bench_train.py [--preset cartpole-exp1] [--seed 0] [--trials N] [--threads 1]
+    python benchmarks/bench_train.py [--preset cartpole-exp1] [--seed 0] [--trials N] [--threads T] [--workers W]
                                      [--rollouts 100] [--run-dir DIR] [--json FILE]
 
 With the defaults this is the paper's Experiment 1 as ``make train`` runs it (several hours on a
@@ -32,21 +32,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--preset", default="cartpole-exp1")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--trials", type=int, default=None, help="default: the preset's")
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--threads", type=int, default=None, help="torch threads per process (default: the preset's)")
+    ap.add_argument("--workers", type=int, default=None,
+                    help="processes sharing each policy search (default: the preset's)")
     ap.add_argument("--rollouts", type=int, default=100, help="test rollouts per training target")
     ap.add_argument("--run-dir", type=Path, default=None, help="an empty or new directory (default: a temporary one)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
 
     from spmt_rl.experiments.runs import evaluate, load_agents, train
+    from spmt_rl.moments._kernel import extension_available
 
     logging.basicConfig(level=logging.WARNING)
-    torch.set_num_threads(args.threads)
+    names = {"threads": args.threads, "search_workers": args.workers}
+    overrides = {k: v for k, v in names.items() if v is not None}
     run_dir = args.run_dir or Path(tempfile.mkdtemp(prefix="bench_train_"))
     if run_dir.exists() and any(run_dir.iterdir()):
         ap.error(f"{run_dir} is not empty: time to policy is measured from scratch")
     t0 = time.perf_counter()
-    train(args.preset, run_dir, args.trials, args.seed, progress=False)
+    train(args.preset, run_dir, args.trials, args.seed, progress=False, **overrides)
     t_train = time.perf_counter() - t0
     t0 = time.perf_counter()
     evaluate(run_dir, rollouts=args.rollouts)
@@ -54,8 +58,10 @@ def main(argv: list[str] | None = None) -> int:
 
     agents = load_agents(run_dir)
     rows = [h for a in agents for h in a.history]
+    cfg = agents[0].config
     print(f"preset {args.preset}, seed {args.seed}, {len(rows)} trials, torch {torch.__version__}, "
-          f"{torch.get_num_threads()} thread(s); run directory {run_dir}")
+          f"{torch.get_num_threads()} thread(s) x {cfg.search_workers} process(es) per search; "
+          f"C++ kernel {'on' if extension_available() else 'off'}; run directory {run_dir}")
     print(f"{'trial':>5} {'N':>5} {'sparse':>6} {'fit s':>7} {'search s':>9} {'iters':>6} {'evals':>6} "
           f"{'s/eval':>7} {'objective':>10} {'restart':>8}")
     for h in rows:
@@ -83,6 +89,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{phases['policy_search'] / max(1, evals):.3f} s each; restarts run {restarts}, won {won}")
     if args.json:
         args.json.write_text(json.dumps({"preset": args.preset, "seed": args.seed, "threads": torch.get_num_threads(),
+                                         "search_workers": cfg.search_workers,
                                          "wall_s": total, "phases_s": phases, "evaluations": evals,
                                          "iterations": iters, "restarts": restarts, "restarts_won": won,
                                          "run_dir": str(run_dir)}, indent=2))

@@ -69,7 +69,11 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=_non_negative, default=0)
     t.add_argument("--run-dir", type=Path, default=None, help="default: runs/<preset>-seed<S>")
     t.add_argument("--no-progress", action="store_true")
-    t.add_argument("--threads", type=_positive, default=None, help="torch threads (default: torch's choice)")
+    t.add_argument("--threads", type=_positive, default=None,
+                   help="torch threads per process (default: the preset's, else torch's choice; new runs only)")
+    t.add_argument("--workers", type=_positive, default=None,
+                   help="processes sharing each policy search, the training targets split between them "
+                        "(default: the preset's; new runs only)")
     t.add_argument("--policy-iters", type=_positive, default=None, help="L-BFGS iterations per policy search")
     t.add_argument("--policy-restarts", type=_non_negative, default=None,
                    help="further searches per trial from perturbed best parameters (new runs only)")
@@ -105,12 +109,9 @@ def _run(args: argparse.Namespace) -> int:
     if args.command == "train":
         from .runs import train
 
-        if args.threads:
-            import torch
-
-            torch.set_num_threads(args.threads)
         run_dir = args.run_dir or Path("runs") / f"{args.preset}-seed{args.seed}"
-        names = {"policy_iters": args.policy_iters, "policy_restarts": args.policy_restarts, "squash": args.squash}
+        names = {"policy_iters": args.policy_iters, "policy_restarts": args.policy_restarts, "squash": args.squash,
+                 "threads": args.threads, "search_workers": args.workers}
         overrides = {k: v for k, v in names.items() if v is not None}
         agent = train(args.preset, run_dir, args.trials, args.seed, progress=not args.no_progress, **overrides)
         log.info("done: %d trials, last cost sum %.3f", len(agent.history), agent.history[-1]["cost_sum"])

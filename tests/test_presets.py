@@ -25,9 +25,10 @@ def test_cartpole_presets_are_the_papers_experiments_with_one_search_setting():
     np.testing.assert_array_equal(e3.agent.target_cov, np.zeros((4, 4)))
     assert (e1.trials, e2.trials, e3.trials) == (20, 20, 10)
     assert not e1.independent and not e2.independent and e3.independent
-    # the search setting: 150 L-BFGS iterations and one restart; everything else the agent's defaults
+    # the search setting: 150 L-BFGS iterations and one restart, each search shared by two one-thread
+    # processes; everything else the agent's defaults
     assert e1.agent == AgentConfig(e1.agent.training_targets, e1.agent.target_cov, policy_iters=150,
-                                   policy_restarts=1)  # fmt: skip
+                                   policy_restarts=1, search_workers=2, threads=1)  # fmt: skip
     # the horizon is the env's time limit, 40 steps = 4 s, as in the paper
     assert SPMTPILCO.from_config(make_env(e1.env_id), e1.agent, progress=False).config.horizon == 40
 
