@@ -14,6 +14,7 @@ from collections.abc import Sequence
 
 import torch
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 from spmt_rl.moments import _validate as v
 
@@ -75,7 +76,15 @@ def _angle_stats(mi: Tensor, sii: Tensor):
 
 def sin_core(mi: Tensor, sii: Tensor, sc: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """``y = sc * sin(a)`` for ``a ~ N(mi (..., K), sii (..., K, K))``: ``M``, ``V`` and the
-    diagonal ``(..., K)`` of the solved cross ``E[dy/da]`` (no checks; the kernel of :func:`sin_moments`)."""
+    diagonal ``(..., K)`` of the solved cross ``E[dy/da]`` (no checks; the kernel of :func:`sin_moments`).
+
+    Differentiable through :class:`_SinMoments`, whose backward is written by hand (PILCO's ``gSin``
+    derivatives); :func:`_sin_core_autograd` is the same forward in plain autograd."""
+    return _SinMoments.apply(mi, sii, sc)
+
+
+def _sin_core_autograd(mi: Tensor, sii: Tensor, sc: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`sin_core` with gradients from autograd (the reference of its hand-written backward)."""
     e, hp, hm, dm, sm = _angle_stats(mi, sii)
     mu = sc * e * torch.sin(mi)
     var = (sc[:, None] * sc[None, :]) * (hp * torch.cos(dm) - hm * torch.cos(sm))
@@ -101,7 +110,15 @@ def sat_core(mi: Tensor, sii: Tensor, sc: Tensor) -> tuple[Tensor, Tensor, Tenso
 def trig_core(mi: Tensor, sii: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """``y = [sin a_1, cos a_1, ...]`` for ``a ~ N(mi (..., K), sii (..., K, K))``: ``M (..., 2K)``,
     ``V (..., 2K, 2K)`` and ``jac (..., 2K)``, the nonzero entries of the solved cross ``E[dy/da]``
-    (``y_2k`` and ``y_2k+1`` depend on ``a_k`` only). No checks; the kernel of :func:`trig_moments`."""
+    (``y_2k`` and ``y_2k+1`` depend on ``a_k`` only). No checks; the kernel of :func:`trig_moments`.
+
+    Differentiable through :class:`_TrigMoments` (hand-written backward, PILCO's ``gTrigd``);
+    :func:`_trig_core_autograd` is the same forward in plain autograd."""
+    return _TrigMoments.apply(mi, sii)
+
+
+def _trig_forward(mi: Tensor, sii: Tensor):
+    """The forward of :func:`trig_core` and the blocks the backward reuses."""
     e, hp, hm, dm, sm = _angle_stats(mi, sii)
     cd, cs_, sd, ss = torch.cos(dm), torch.cos(sm), torch.sin(dm), torch.sin(sm)
     v_ss = hp * cd - hm * cs_
@@ -112,10 +129,94 @@ def trig_core(mi: Tensor, sii: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     blocks = torch.stack([torch.stack([v_ss, v_sc], -1), torch.stack([v_cs, v_cc], -1)], -3)
     batch, k = mi.shape[:-1], mi.shape[-1]
     var = blocks.reshape(*batch, 2 * k, 2 * k)
-    es, ec = e * torch.sin(mi), e * torch.cos(mi)
+    sin_m, cos_m = torch.sin(mi), torch.cos(mi)
+    es, ec = e * sin_m, e * cos_m
     mu = torch.stack([es, ec], -1).reshape(*batch, 2 * k)
     jac = torch.stack([ec, -es], -1).reshape(*batch, 2 * k)
-    return mu, var, jac
+    return (mu, var, jac), (e, hp, hm, cd, cs_, sd, ss, sin_m, cos_m)
+
+
+def _trig_core_autograd(mi: Tensor, sii: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`trig_core` with gradients from autograd (the reference of its hand-written backward)."""
+    return _trig_forward(mi, sii)[0]
+
+
+def _angle_backward(sii: Tensor, e: Tensor, hp: Tensor, hm: Tensor, g_hp: Tensor, g_hm: Tensor, g_dm: Tensor,
+                    g_sm: Tensor, g_e: Tensor) -> tuple[Tensor, Tensor]:
+    """``(d/d mi, d/d sii)`` from the gradients of :func:`_angle_stats`'s outputs ``hp, hm, dm, sm, e``.
+
+    ``sii`` is read entry by entry, as the forward reads it: ``S_ij`` in ``hp_ij, hm_ij``, and the
+    diagonal in ``e``. With ``a = (S_ii + S_jj) / 2``, ``d hp_ij / d S_ij = exp(S_ij - a) / 2`` and
+    ``d hm_ij / d S_ij = -exp(-S_ij - a) / 2`` (no positive exponent for PSD ``S``), and
+    ``d e_i / d S_ii = -e_i / 2`` reaches ``hp`` and ``hm`` through both of their indices.
+    """
+    dg = torch.diagonal(sii, dim1=-2, dim2=-1)
+    a = 0.5 * (dg[..., :, None] + dg[..., None, :])
+    g_s = 0.5 * (g_hp * torch.exp(sii - a) - g_hm * torch.exp(-sii - a))
+    t = g_hp * hp + g_hm * hm
+    g_diag = -0.5 * (e * g_e + t.sum(-1) + t.sum(-2))
+    g_s = g_s + torch.diag_embed(g_diag)
+    g_m = (g_dm - g_dm.mT).sum(-1) + (g_sm + g_sm.mT).sum(-1)
+    return g_m, g_s
+
+
+class _SinMoments(torch.autograd.Function):
+    """:func:`sin_core` with the backward written by hand (checked against :func:`_sin_core_autograd`)."""
+
+    @staticmethod
+    def forward(ctx, mi: Tensor, sii: Tensor, sc: Tensor):
+        e, hp, hm, dm, sm = _angle_stats(mi, sii)
+        cd, cs_ = torch.cos(dm), torch.cos(sm)
+        sin_m, cos_m = torch.sin(mi), torch.cos(mi)
+        w = hp * cd - hm * cs_
+        scale = sc[:, None] * sc[None, :]
+        ctx.save_for_backward(sii, sc, e, hp, hm, cd, cs_, w, sin_m, cos_m, dm, sm)
+        return sc * e * sin_m, scale * w, sc * e * cos_m
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g_mu: Tensor, g_var: Tensor, g_jac: Tensor):
+        sii, sc, e, hp, hm, cd, cs_, w, sin_m, cos_m, dm, sm = ctx.saved_tensors
+        g = g_var * (sc[:, None] * sc[None, :])
+        a_mu, a_jac = g_mu * sc, g_jac * sc
+        g_e = a_mu * sin_m + a_jac * cos_m
+        g_m, g_s = _angle_backward(sii, e, hp, hm, g * cd, -g * cs_, -(g * hp) * torch.sin(dm),
+                                   (g * hm) * torch.sin(sm), g_e)  # fmt: skip
+        g_m = g_m + e * (a_mu * cos_m - a_jac * sin_m)
+        g_sc = None
+        if ctx.needs_input_grad[2]:
+            gw = g_var * w
+            g_sc = e * (g_mu * sin_m + g_jac * cos_m) + (gw * sc[None, :]).sum(-1) + (gw * sc[:, None]).sum(-2)
+            g_sc = g_sc.reshape(-1, sc.shape[-1]).sum(0).reshape(sc.shape) if g_sc.dim() > sc.dim() else g_sc
+        return g_m, g_s, g_sc
+
+
+class _TrigMoments(torch.autograd.Function):
+    """:func:`trig_core` with the backward written by hand (checked against :func:`_trig_core_autograd`)."""
+
+    @staticmethod
+    def forward(ctx, mi: Tensor, sii: Tensor):
+        out, saved = _trig_forward(mi, sii)
+        ctx.save_for_backward(sii, *saved)
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g_mu: Tensor, g_var: Tensor, g_jac: Tensor):
+        sii, e, hp, hm, cd, cs_, sd, ss, sin_m, cos_m = ctx.saved_tensors
+        batch, k = sii.shape[:-2], sii.shape[-1]
+        gb = g_var.reshape(*batch, k, 2, k, 2)
+        g_ss, g_sc, g_cs, g_cc = gb[..., :, 0, :, 0], gb[..., :, 0, :, 1], gb[..., :, 1, :, 0], gb[..., :, 1, :, 1]
+        g_hp = (g_ss + g_cc) * cd + (g_sc - g_cs) * sd
+        g_hm = (g_cc - g_ss) * cs_ + (g_sc + g_cs) * ss
+        g_dm = (g_sc - g_cs) * hp * cd - (g_ss + g_cc) * hp * sd
+        g_sm = (g_sc + g_cs) * hm * cs_ - (g_cc - g_ss) * hm * ss
+        gm2, gj2 = g_mu.reshape(*batch, k, 2), g_jac.reshape(*batch, k, 2)
+        g_es = gm2[..., 0] - gj2[..., 1]  # es enters mu (sin slot) and jac (cos slot, negated)
+        g_ec = gm2[..., 1] + gj2[..., 0]
+        g_e = g_es * sin_m + g_ec * cos_m
+        g_m, g_s = _angle_backward(sii, e, hp, hm, g_hp, g_hm, g_dm, g_sm, g_e)
+        return g_m + e * (g_es * cos_m - g_ec * sin_m), g_s
 
 
 def _selector(idx: Tensor, d: int, like: Tensor) -> Tensor:
@@ -227,7 +328,19 @@ def saturating_cost(mean: Tensor, cov: Tensor, target: Tensor, weight: Tensor, *
 
 def _saturating_core(mean: Tensor, cov: Tensor, target: Tensor, weight: Tensor, solved_cross: bool):
     """:func:`saturating_cost` without checks. Both moments ``log E[exp(-c/2 (x - z)^T W (x - z))]``
-    (``c = 1, 2``) come from one batched LU solve with ``A_c = I + c S W``."""
+    (``c = 1, 2``) come from one batched LU solve with ``A_c = I + c S W``.
+
+    Differentiable through :class:`_SaturatingCost` (hand-written backward, PILCO's ``lossSat``
+    derivatives) when ``weight`` needs no gradient, else through plain autograd
+    (:func:`_saturating_core_autograd`)."""
+    if weight.requires_grad:
+        return _saturating_core_autograd(mean, cov, target, weight, solved_cross)
+    ec, variance, cs = _SaturatingCost.apply(mean, cov, target, weight)
+    return ec, variance, cs if solved_cross else (cov @ cs[..., None])[..., 0]
+
+
+def _saturating_forward(mean: Tensor, cov: Tensor, target: Tensor, weight: Tensor):
+    """``(1 - g1, g2 - g1^2, S^{-1} cov[x, c])`` and the LU factors, ``W A_c^{-1} delta`` and ``log g_c``."""
     d = mean.shape[-1]
     delta = (mean - target)[..., None]  # (..., D, 1)
     eye = torch.eye(d, dtype=mean.dtype, device=mean.device)
@@ -244,8 +357,63 @@ def _saturating_core(mean: Tensor, cov: Tensor, target: Tensor, weight: Tensor, 
     # g2 - g1^2 with g2 >= g1^2 (Jensen): no overflow and exactly zero at S = 0
     variance = torch.exp(log_g2) * -torch.expm1((2 * log_g1 - log_g2).clamp_max(0))
     cs = g1[..., None] * wy[0, ..., 0]
-    cross = cs if solved_cross else (cov @ cs[..., None])[..., 0]
-    return 1 - g1, variance, cross
+    return (1 - g1, variance, cs), (delta, lu, piv, wy, log_g)
+
+
+def _saturating_core_autograd(mean: Tensor, cov: Tensor, target: Tensor, weight: Tensor, solved_cross: bool):
+    """:func:`_saturating_core` with gradients from autograd (the reference of its hand-written backward)."""
+    ec, variance, cs = _saturating_forward(mean, cov, target, weight)[0]
+    return ec, variance, cs if solved_cross else (cov @ cs[..., None])[..., 0]
+
+
+def _unbroadcast(grad: Tensor, shape: torch.Size) -> Tensor:
+    """``grad`` summed over the dimensions that broadcasting added to or expanded in ``shape``."""
+    while grad.dim() > len(shape):
+        grad = grad.sum(0)
+    dims = [i for i, n in enumerate(shape) if n == 1 and grad.shape[i] != 1]
+    return grad.sum(dims, keepdim=True) if dims else grad
+
+
+class _SaturatingCost(torch.autograd.Function):
+    """``(E[c], V[c], S^{-1} cov[x, c])`` of the saturating cost with the backward written by hand.
+
+    With ``A_c = I + c S W``, ``Phi_c = W A_c^{-1}``, ``delta = m - z``, ``wy_c = Phi_c delta``,
+    ``u_c = Phi_c^T delta`` and ``log g_c = -1/2 log|A_c| - c/2 delta^T Phi_c delta``:
+    ``d log g_c / d delta = -c/2 (wy_c + u_c)``, ``d log g_c / d S = -c/2 Phi_c^T + c^2/2 u_c wy_c^T``, and
+    through ``cs = g_1 wy_1``, ``d wy_1 = Phi_1 d delta - Phi_1 dS wy_1``. ``W`` is a constant here.
+    """
+
+    @staticmethod
+    def forward(ctx, mean: Tensor, cov: Tensor, target: Tensor, weight: Tensor):
+        out, (delta, lu, piv, wy, log_g) = _saturating_forward(mean, cov, target, weight)
+        ctx.save_for_backward(mean, cov, target, weight, delta, lu, piv, wy, log_g)
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g_ec: Tensor, g_var: Tensor, g_cs: Tensor):
+        mean, cov, target, weight, delta, lu, piv, wy, log_g = ctx.saved_tensors
+        g = torch.exp(log_g)  # (2, ...): g1, g2
+        g1, g2 = g[0], g[1]
+        wy1 = wy[0, ..., 0]  # (..., D)
+        # d/d g1 and d/d g2, then d/d log g_c
+        d_g1 = -g_ec - 2 * g1 * g_var + (g_cs * wy1).sum(-1)
+        d_log = torch.stack([d_g1 * g1, g_var * g2])  # (2, ...)
+        c = torch.tensor([1.0, 2.0], dtype=mean.dtype, device=mean.device).view(2, *([1] * (d_log.dim() - 1)))
+        # Phi_c^T = A_c^{-T} W^T, and u_c = Phi_c^T delta
+        phi_t = torch.linalg.lu_solve(lu, piv, weight.mT.expand(lu.shape), adjoint=True)  # (2, ..., D, D)
+        u = (phi_t @ delta)[..., 0]  # (2, ..., D)
+        w = wy[..., 0]
+        k = (d_log * c)[..., None]  # (2, ..., 1)
+        g_wy1 = g_cs * g1[..., None]  # (..., D)
+        pg = (phi_t[0] @ g_wy1[..., None])[..., 0]  # Phi_1^T g_wy1
+        g_delta = (-0.5 * k * (w + u)).sum(0) + pg
+        uw = u[..., :, None] * w[..., None, :]  # (2, ..., D, D)
+        g_cov = (-0.5 * k[..., None] * phi_t + 0.5 * (k * c[..., None])[..., None] * uw).sum(0)
+        g_cov = g_cov - pg[..., :, None] * wy1[..., None, :]
+        g_mean = _unbroadcast(g_delta, mean.shape) if ctx.needs_input_grad[0] else None
+        g_target = _unbroadcast(-g_delta, target.shape) if ctx.needs_input_grad[2] else None
+        return g_mean, _unbroadcast(g_cov, cov.shape), g_target, None
 
 
 def affine_moments(mean: Tensor, cov: Tensor, A: Tensor, b: Tensor, *, solved_cross: bool = False,
