@@ -42,8 +42,9 @@ train: install
 
 # The paper's three cart-pole experiments, SEEDS seeds each, with the presets' search settings
 # (150 iterations, one restart per search; the run names say restart1). Each run trains (resuming from its checkpoint),
-# then evaluates by the paper's protocol; `make -j2 experiments` keeps both cores busy, and an interrupted
-# campaign continues where it stopped. Several hours per five-target run on a 2-core machine.
+# then evaluates by the paper's protocol; an interrupted campaign continues where it stopped. The runs go one
+# after another: each five-target run uses two cores itself (its presets split every policy search over two
+# one-thread processes).
 SEEDS ?= 0 1 2
 EXPERIMENTS := $(foreach e,exp1 exp2 exp3,$(foreach s,$(SEEDS),cartpole-$(e)-restart1-seed$(s)))
 .PHONY: $(EXPERIMENTS)
@@ -52,7 +53,7 @@ experiments: $(EXPERIMENTS)
 
 $(EXPERIMENTS): install
 	$(VENV)/bin/spmt-rl train --preset $(firstword $(subst -restart1-, ,$@)) --seed $(lastword $(subst seed, ,$@)) \
-		--threads 1 --no-progress --run-dir runs/$@ >> runs/$@.log 2>&1
+		--no-progress --run-dir runs/$@ >> runs/$@.log 2>&1
 	$(VENV)/bin/spmt-rl evaluate runs/$@ --rollouts 100 --generalisation >> runs/$@.log 2>&1
 	@echo "$@: runs/$@/results.json, runs/$@/figures/"
 
