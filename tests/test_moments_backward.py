@@ -131,3 +131,71 @@ def test_a_weight_that_needs_gradients_goes_through_autograd():
     z = torch.randn(3, generator=g, dtype=F64)
     w = _weight(g, 3).requires_grad_()
     assert gradcheck(lambda ww: _cost(m, s, z, ww @ ww.mT * 0.5)[0], (w,))
+
+
+# ----------------------------------------------------------------------------- GP moment matching
+def _prepared_gp(g, n=12, d=3, e=2, with_w=True):
+    from spmt_rl.moments import gp_factors, prepare_gp
+
+    x = torch.randn(n, d, generator=g, dtype=F64)
+    y = torch.randn(n, e, generator=g, dtype=F64)
+    ls = 0.5 + torch.rand(e, d, generator=g, dtype=F64)
+    sv = 0.5 + torch.rand(e, generator=g, dtype=F64)
+    f = gp_factors(x, y, ls, sv, 0.1 * torch.ones(e, dtype=F64))
+    return prepare_gp(f.support, f.beta, f.lengthscales, f.signal_var, f.inv_kernel if with_w else None)
+
+
+def _gp_composed(m, s, gp, solved_cross):
+    from spmt_rl.moments import gp as G
+
+    return G._batched(G._moments_composed, m, s, gp, contract=G.contract, solved_cross=solved_cross)
+
+
+@pytest.mark.parametrize("with_w", [True, False])
+@pytest.mark.parametrize("solved_cross", [True, False])
+def test_gp_moments_backward_equals_autograd_of_the_composition(with_w, solved_cross):
+    from spmt_rl.moments import gp_moments_prepared
+
+    g = torch.Generator().manual_seed(6)
+    gp = _prepared_gp(g, with_w=with_w)
+    m, s = _gaussian(g, 4, k=3, scale=0.4)
+    outs = _gp_composed(m, s, gp, solved_cross)
+    weights = [torch.randn(o.shape, generator=g, dtype=F64) for o in outs]
+    o1, g1 = _grads(lambda a, b: gp_moments_prepared(a, b, gp, solved_cross=solved_cross), [m, s], weights)
+    o2, g2 = _grads(lambda a, b: _gp_composed(a, b, gp, solved_cross), [m, s], weights)
+    for a, b in zip(o1, o2, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    for a, b in zip(g1, g2, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-14 * b.abs().max().item())
+
+
+def test_gp_moments_backward_passes_gradcheck_and_batches():
+    from spmt_rl.moments import gp_moments_prepared
+
+    g = torch.Generator().manual_seed(7)
+    gp = _prepared_gp(g, n=8)
+    m, chol = _gaussian(g, 2, k=3, scale=0.4)
+    m.requires_grad_()
+    chol.requires_grad_()
+    assert gradcheck(lambda a, c: gp_moments_prepared(a, c @ c.mT, gp), (m, chol))
+    m5, s5 = _gaussian(g, 5, k=3, scale=0.4)
+    outs = gp_moments_prepared(m5, s5, gp)
+    weights = [torch.randn(o.shape, generator=g, dtype=F64) for o in outs]
+    _, batched = _grads(lambda a, b: gp_moments_prepared(a, b, gp), [m5, s5], weights)
+    for i in range(5):
+        _, one = _grads(lambda a, b: gp_moments_prepared(a, b, gp), [m5[i], s5[i]], [w[i] for w in weights])
+        torch.testing.assert_close(batched[0][i], one[0], rtol=1e-12, atol=1e-15)
+        torch.testing.assert_close(batched[1][i], one[1], rtol=1e-12, atol=1e-15)
+
+
+def test_gp_factors_that_need_gradients_get_them_through_the_composition():
+    """An RBF policy's factors are parameters: the gradient reaches them (the hand-written backward is only
+    used for constant factors)."""
+    from spmt_rl.moments import gp_moments_from_factors
+
+    g = torch.Generator().manual_seed(8)
+    gp = _prepared_gp(g, n=6, with_w=False)
+    beta = gp.beta.clone().requires_grad_()
+    m, s = _gaussian(g, 2, k=3, scale=0.4)
+    assert gradcheck(lambda b: gp_moments_from_factors(m, s, gp.support, b, gp.lengthscales, gp.signal_var)[0],
+                     (beta,))  # fmt: skip

@@ -190,14 +190,7 @@ class ExpPairContract(torch.autograd.Function):
     @staticmethod
     def forward(ctx, p: Tensor, r: Tensor, beta_a: Tensor, beta_b: Tensor, inv_kernel: Tensor | None, e: int,
                 need_grad: bool, symmetric_diagonal: bool = False):
-        f = _padded(p.shape[-1])  # rows per block of products: [x, 1] padded with zero columns
-        op = _extension() if _extension_fits(p, r, beta_a, beta_b, inv_kernel) else None
-        if op is None:
-            out1, out2, uv, uvw = _forward_torch(p, r, beta_a, beta_b, inv_kernel, e, need_grad, symmetric_diagonal)
-        else:
-            out1, out2, uv, uvw = op(p, r, beta_a, beta_b, inv_kernel, e, need_grad, symmetric_diagonal, f)
-            uv = uv if need_grad else None
-            uvw = uvw if need_grad and inv_kernel is not None else None
+        out1, out2, uv, uvw, f = contract_forward(p, r, beta_a, beta_b, inv_kernel, e, need_grad, symmetric_diagonal)
         ctx.e, ctx.f = e, f
         ctx.has_w = inv_kernel is not None
         if need_grad:
@@ -209,15 +202,7 @@ class ExpPairContract(torch.autograd.Function):
     def backward(ctx, g1: Tensor, g2: Tensor):
         p, r, beta_a, beta_b, inv_kernel, uv, uvw = ctx.saved_tensors
         e, f, d = ctx.e, ctx.f, p.shape[-1] - 1
-        # (K, B, D + 1, N) each: rows [:D] pair with P (resp. R), row D with alpha (resp. gamma)
-        gk = g1[..., None, None]
-        left = gk * beta_a[:, None, None, :] * uv[:, :, : d + 1]
-        right = gk * beta_b[:, None, None, :] * uv[:, :, f : f + d + 1]
-        if ctx.has_w:
-            s2 = g2[..., None, None]  # (E, B, 1, 1)
-            left[:e] += s2 * uvw[:, :, : d + 1]
-            right[:e] += s2 * uvw[:, :, f : f + d + 1]
-        gp, gr = left.mT, right.mT  # (K, B, N, D + 1): [dP, dalpha] and [dR, dgamma]
+        gp, gr = contract_backward(g1, g2 if ctx.has_w else None, beta_a, beta_b, uv, uvw, e, f, d)
         gba = gbb = gw = None
         if ctx.needs_input_grad[2]:
             gba = (g1[..., None] * uv[:, :, d]).sum(1)
@@ -226,6 +211,37 @@ class ExpPairContract(torch.autograd.Function):
         if ctx.has_w and ctx.needs_input_grad[4]:
             gw = _inv_kernel_grad(p, r, g2, inv_kernel.shape)
         return gp, gr, gba, gbb, gw, None, None, None
+
+
+def contract_forward(p: Tensor, r: Tensor, beta_a: Tensor, beta_b: Tensor, inv_kernel: Tensor | None, e: int,
+                     need_grad: bool, symmetric_diagonal: bool):
+    """The forward of :class:`ExpPairContract` outside autograd: ``(out1, out2, uv, uvw, f)``, by the C++
+    forward when it takes the inputs, else :func:`_forward_torch` (``uv``, ``uvw``: the backward's
+    products, None unless ``need_grad``; ``f``: their padded row count)."""
+    f = _padded(p.shape[-1])  # rows per block of products: [x, 1] padded with zero columns
+    op = _extension() if _extension_fits(p, r, beta_a, beta_b, inv_kernel) else None
+    if op is None:
+        out1, out2, uv, uvw = _forward_torch(p, r, beta_a, beta_b, inv_kernel, e, need_grad, symmetric_diagonal)
+    else:
+        out1, out2, uv, uvw = op(p, r, beta_a, beta_b, inv_kernel, e, need_grad, symmetric_diagonal, f)
+        uv = uv if need_grad else None
+        uvw = uvw if need_grad and inv_kernel is not None else None
+    return out1, out2, uv, uvw, f
+
+
+def contract_backward(g1: Tensor, g2: Tensor | None, beta_a: Tensor, beta_b: Tensor, uv: Tensor, uvw: Tensor | None,
+                      e: int, f: int, d: int) -> tuple[Tensor, Tensor]:
+    """``(d/dp, d/dr)``, each `(K, B, N, D + 1)` (``[dP, dalpha]`` and ``[dR, dgamma]``), from the gradients
+    ``g1: (K, B)`` of ``out1`` and ``g2: (E, B)`` of ``out2`` (None: no ``W`` term) and the forward's products."""
+    # (K, B, D + 1, N) each: rows [:D] pair with P (resp. R), row D with alpha (resp. gamma)
+    gk = g1[..., None, None]
+    left = gk * beta_a[:, None, None, :] * uv[:, :, : d + 1]
+    right = gk * beta_b[:, None, None, :] * uv[:, :, f : f + d + 1]
+    if g2 is not None:
+        s2 = g2[..., None, None]  # (E, B, 1, 1)
+        left[:e] += s2 * uvw[:, :, : d + 1]
+        right[:e] += s2 * uvw[:, :, f : f + d + 1]
+    return left.mT, right.mT
 
 
 def _forward_torch(p: Tensor, r: Tensor, beta_a: Tensor, beta_b: Tensor, inv_kernel: Tensor | None, e: int,

@@ -27,9 +27,17 @@ from typing import NamedTuple
 
 import torch
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 from spmt_rl.moments import _validate as v
-from spmt_rl.moments._kernel import Pairs, contract, contract_autograd, pair_order
+from spmt_rl.moments._kernel import (
+    Pairs,
+    contract,
+    contract_autograd,
+    contract_backward,
+    contract_forward,
+    pair_order,
+)
 
 __all__ = ["GPFactors", "gp_factors", "gp_moments", "gp_moments_from_factors"]
 
@@ -305,7 +313,24 @@ def _batched(fn, mean: Tensor, cov: Tensor, *args, contract: Contract, solved_cr
 
 
 def _moments(m: Tensor, s: Tensor, gp: PreparedGP, *, contract: Contract) -> tuple[Tensor, Tensor, Tensor]:
-    """Core: ``m (B, D)``, ``s (B, D, D)`` -> ``M (B, E)``, ``V (B, E, E)``, ``S^{-1}C (B, D, E)``."""
+    """Core: ``m (B, D)``, ``s (B, D, D)`` -> ``M (B, E)``, ``V (B, E, E)``, ``S^{-1}C (B, D, E)``.
+
+    With the memory-lean contraction and constant factors (a dynamics model during policy search) this
+    is :class:`_GPMoments`, whose backward is written by hand; otherwise (factors that need gradients,
+    as an RBF policy's, or the autograd reference) the composition :func:`_moments_composed`."""
+    wants_grad = torch.is_grad_enabled() and (m.requires_grad or s.requires_grad)
+    if wants_grad and contract is _kernel_contract and not any(isinstance(t, Tensor) and t.requires_grad
+                                                               for t in gp):
+        return _GPMoments.apply(m, s, gp)
+    return _moments_composed(m, s, gp, contract=contract)
+
+
+_kernel_contract = contract
+
+
+def _moments_composed(m: Tensor, s: Tensor, gp: PreparedGP, *, contract: Contract
+                      ) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`_moments` as a composition of differentiable operations (gradients from autograd)."""
     nu = gp.support[None] - m[:, None, :]  # (B, N, D)
     mu, cs = _mean_terms(nu, s, gp.beta, gp.inv_l, gp.log_sv)
     p, r = _pair_factors(nu, s, gp)
@@ -362,3 +387,109 @@ def _pair_factors(nu: Tensor, s: Tensor, gp: PreparedGP) -> tuple[Tensor, Tensor
     alpha = logk[ia] + 0.5 * (uag * ua).sum(-1) - 0.5 * logdet[..., None]
     gamma = logk[ib] + 0.5 * ((ub @ g) * ub).sum(-1)
     return torch.cat([uag, alpha[..., None]], -1), torch.cat([ub, gamma[..., None]], -1)
+
+
+class _GPMoments(torch.autograd.Function):
+    """:func:`_moments_composed` for constant factors, with the backward to ``m`` and ``s`` written by hand.
+
+    ``s`` must be symmetric (:func:`_batched` symmetrises it); the gradient returned for it is symmetric.
+    Notation as in :func:`_mean_terms` and :func:`_pair_factors`, per output ``a`` and pair ``k = (a, b)``:
+
+    * mean terms: ``B_a = I + L_a^{-1/2} S L_a^{-1/2}``, ``C_a = B_a^{-1}``, ``log q_ai = log s_a^2 -
+      1/2 log|B_a| - 1/2 nut_ai^T C_a nut_ai``, ``M_a = sum_i beta_ai q_ai``, ``S^{-1} C = L_a^{-1/2} C_a t_a``
+      with ``t_a = sum_i beta_ai q_ai nut_ai``; so ``dC_a = -C_a dB_a C_a`` and ``d log|B_a| = tr(C_a dB_a)``;
+    * pair factors: ``T_k = I + P S P`` (``P = diag(pd_k)``), ``G_k = P^{-1} (I - T_k^{-1}) P^{-1}``, so
+      ``dG_k = A_k dS A_k^T`` with ``A_k = I - G_k P^2``, and ``d log|T_k| = tr(P T_k^{-1} P dS)`` with
+      ``P T_k^{-1} P = P^2 - P^2 G_k P^2``; ``alpha = log k_a - 1/2 log|T_k| + 1/2 u_a^T G_k u_a``,
+      ``gamma = log k_b + 1/2 u_b^T G_k u_b``, ``p = [G_k u_a, alpha]``, ``r = [u_b, gamma]``;
+    * the contraction's backward gives ``d/dp`` and ``d/dr`` (:func:`~spmt_rl.moments._kernel.contract_backward`).
+    """
+
+    @staticmethod
+    def forward(ctx, m: Tensor, s: Tensor, gp: PreparedGP):
+        d = s.shape[-1]
+        e = gp.beta.shape[0]
+        eye = torch.eye(d, dtype=s.dtype, device=s.device)
+        nu = gp.support[None] - m[:, None, :]  # (B, N, D)
+        # mean terms
+        il = gp.inv_l
+        chol = torch.linalg.cholesky(eye + s[:, None] * (il[:, :, None] * il[:, None, :]))  # (B, E, D, D)
+        nut = nu[:, None] * il[None, :, None, :]  # (B, E, N, D)
+        w = torch.linalg.solve_triangular(chol, nut.mT, upper=False)  # (B, E, D, N)
+        half_logdet = torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)  # (B, E)
+        bq = gp.beta * torch.exp(gp.log_sv[:, None] - half_logdet[..., None] - 0.5 * w.square().sum(-2))
+        t = (bq[..., None, :] @ nut)[..., 0, :]  # (B, E, D)
+        ct = torch.cholesky_solve(t[..., None], chol)[..., 0]  # C_a t_a
+        mu = bq.sum(-1)
+        # pair factors
+        ia, ib = gp.pair_a, gp.pair_b
+        psp = s * gp.pp[:, None]  # (K, B, D, D)
+        chol2 = torch.linalg.cholesky(eye + psp)
+        logdet = 2 * torch.log(torch.diagonal(chol2, dim1=-2, dim2=-1)).sum(-1)  # (K, B)
+        gt = torch.cholesky_solve(psp, chol2)
+        g = 0.5 * (gt + gt.mT) / gp.pp[:, None]  # (K, B, D, D)
+        u = nu * gp.inv_l2[:, None, None, :]  # (E, B, N, D)
+        logk = gp.log_sv[:, None, None] - 0.5 * (nu * u).sum(-1)  # (E, B, N)
+        ua, ub = u[ia], u[ib]
+        uag, ubg = ua @ g, ub @ g
+        alpha = logk[ia] + 0.5 * (uag * ua).sum(-1) - 0.5 * logdet[..., None]
+        gamma = logk[ib] + 0.5 * (ubg * ub).sum(-1)
+        p = torch.cat([uag, alpha[..., None]], -1)
+        r = torch.cat([ub, gamma[..., None]], -1)
+        out1, out2, uv, uvw, f = contract_forward(p, r, gp.beta_a, gp.beta_b, gp.inv_kernel, e, True, True)
+        var = out1.mT[:, gp.pair_of] - mu[:, :, None] * mu[:, None, :]
+        if gp.inv_kernel is not None:
+            var = var + torch.diag_embed(gp.signal_var - out2.mT)
+        ctx.f = f
+        ctx.gp = gp
+        ctx.save_for_backward(chol, nut, bq, t, ct, mu, g, u, ua, ub, uag, ubg, uv, uvw)
+        return mu, var, (ct * il).mT
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g_mu: Tensor, g_var: Tensor, g_cs: Tensor):
+        chol, nut, bq, t, ct, mu, g, u, ua, ub, uag, ubg, uv, uvw = ctx.saved_tensors
+        gp = ctx.gp
+        bsz, e, n, d = nut.shape
+        k_pairs = gp.beta_a.shape[0]
+        il, ia, ib = gp.inv_l, gp.pair_a, gp.pair_b
+        # V = E[f f^T] - M M^T (+ diag(s^2 - out2))
+        g_out1 = g_var.new_zeros(bsz, k_pairs).index_add_(1, gp.pair_of.reshape(-1), g_var.reshape(bsz, e * e))
+        g_mu = g_mu - ((g_var + g_var.mT) @ mu[..., None])[..., 0]
+        g_out2 = -torch.diagonal(g_var, dim1=-2, dim2=-1).mT if gp.inv_kernel is not None else None
+        gpp, grr = contract_backward(g_out1.mT, g_out2, gp.beta_a, gp.beta_b, uv, uvw, e, ctx.f, d)
+        # pair factors
+        g_uag, g_alpha = gpp[..., :d], gpp[..., d]
+        g_ub, g_gamma = grr[..., :d], grr[..., d]
+        g_uag = g_uag + 0.5 * g_alpha[..., None] * ua
+        g_ua = g_uag @ g + 0.5 * g_alpha[..., None] * uag  # G symmetric
+        g_ub = g_ub + g_gamma[..., None] * ubg
+        g_g = ua.mT @ g_uag + 0.5 * (ub * g_gamma[..., None]).mT @ ub  # (K, B, D, D)
+        g_logdet = -0.5 * g_alpha.sum(-1)  # (K, B)
+        g_u = torch.zeros_like(u).index_add_(0, ia, g_ua).index_add_(0, ib, g_ub)
+        g_logk = u.new_zeros(u.shape[:-1]).index_add_(0, ia, g_alpha).index_add_(0, ib, g_gamma)
+        g_nu = (g_u * gp.inv_l2[:, None, None, :] - g_logk[..., None] * u).sum(0)  # (B, N, D)
+        pd2 = gp.pd.square()[:, None, None, :]  # (K, 1, 1, D): P^2 on the right
+        eye = torch.eye(d, dtype=g.dtype, device=g.device)
+        a_k = eye - g * pd2
+        g_s = a_k.mT @ (0.5 * (g_g + g_g.mT)) @ a_k
+        g_s = g_s + g_logdet[..., None, None] * (torch.diag_embed(pd2[..., 0, :].expand_as(g[..., 0, :]))
+                                                  - pd2.mT * g * pd2)  # fmt: skip
+        g_s = g_s.sum(0)  # (B, D, D)
+        # mean terms
+        ci = torch.cholesky_inverse(chol)  # (B, E, D, D)
+        g_cs = g_cs.mT  # (B, E, D)
+        h = il * g_cs
+        g_t = (ci @ h[..., None])[..., 0]
+        g_ci = h[..., :, None] * t[..., None, :]
+        g_bq = (nut @ g_t[..., None])[..., 0] + g_mu[..., None]  # (B, E, N)
+        g_logq = g_bq * bq
+        v = nut @ ci  # rows C_a nut_ai
+        g_nut = bq[..., None] * g_t[..., None, :] - g_logq[..., None] * v
+        g_ci = g_ci - 0.5 * (g_logq[..., None] * nut).mT @ nut
+        g_ci = 0.5 * (g_ci + g_ci.mT)
+        g_ba = -ci @ g_ci @ ci - 0.5 * g_logq.sum(-1)[..., None, None] * ci
+        g_s = g_s + (g_ba * (il[:, :, None] * il[:, None, :])).sum(1)
+        g_nu = g_nu + (g_nut * il[None, :, None, :]).sum(1)
+        g_s = 0.5 * (g_s + g_s.mT)
+        return -g_nu.sum(1), g_s, None
