@@ -354,6 +354,10 @@ class SPMTPILCO:
         A non-finite loss or gradient, or a failed factorisation in the prediction (a line-search trial
         point far outside the sensible range), restores the best parameters seen and ends the search
         with a warning (:func:`spmt_rl.optim.minimize_lbfgs`).
+
+        Returns the best ``objective``, the ``iterations`` and ``evaluations`` (line-search points
+        included) and ``trace``, the best objective after each iteration, from iteration 0 (the starting
+        point; how fast the search converged).
         """
         prop = self._propagator()
         params = [p for p in self.policy.parameters() if p.requires_grad]
@@ -370,7 +374,10 @@ class SPMTPILCO:
         max_iter = max_iter or self.config.policy_iters
         self._emit("search_start", {"max_iter": max_iter, "label": label})
 
+        best_at: dict[int, float] = {}  # the best objective after each L-BFGS iteration
+
         def on_eval(iteration: int, best: float) -> None:
+            best_at[iteration] = best
             self._emit("search_step", {"iteration": iteration, "max_iter": max_iter, "objective": best})
 
         res = minimize_lbfgs(
@@ -378,7 +385,8 @@ class SPMTPILCO:
             tolerance_change=1e-9, catch=(torch.linalg.LinAlgError,),
             catch_reason="linear algebra failed in the prediction", name="policy search", on_eval=on_eval,
         )  # fmt: skip
-        out = {"objective": res.loss, "iterations": res.iterations, "evaluations": res.evaluations}
+        out = {"objective": res.loss, "iterations": res.iterations, "evaluations": res.evaluations,
+               "trace": [best_at[i] for i in sorted(best_at)]}
         self._emit("search_end", out)
         return out
 
@@ -389,10 +397,12 @@ class SPMTPILCO:
         Past the first ``restart_trials`` policy trials the restarts are skipped, their perturbations
         drawn all the same (see :class:`AgentConfig`).
 
-        Returns the summed ``iterations`` and ``evaluations``, the best ``objective`` and, with restarts,
-        ``restart_objectives`` (the first search's objective, then each restart's).
+        Returns the summed ``iterations`` and ``evaluations``, the best ``objective``, ``search_traces``
+        (each search's ``trace``, see :meth:`optimize_policy`) and, with restarts, ``restart_objectives``
+        (the first search's objective, then each restart's).
         """
         out = self.optimize_policy()
+        out["search_traces"] = [out.pop("trace")]
         cfg = self.config
         if cfg.policy_restarts <= 0:
             return out
@@ -409,6 +419,7 @@ class SPMTPILCO:
             _assign(params, [v + e for v, e in zip(best, noise, strict=True)])
             res = self.optimize_policy(label=f"restart {k + 1}/{cfg.policy_restarts}")
             objectives.append(res["objective"])
+            out["search_traces"].append(res["trace"])
             out["iterations"] += res["iterations"]
             out["evaluations"] += res["evaluations"]
             if res["objective"] < out["objective"]:

@@ -3,7 +3,8 @@
 Prints, per trial, the data size, the model fit and policy search times, the L-BFGS iterations and
 evaluations of J + dJ (line-search trial points included), the time per evaluation and whether a
 restart won; then the totals per phase (model fit, policy search, rollouts, evaluation, the rest)
-and the evaluation counts. The run directory is kept, so the run can be inspected or resumed.
+and the evaluation counts, with how many iterations the searches ran after their objective had come
+within 0.1 % (0.01 %) of its final value. The run directory is kept, so the run can be inspected or resumed.
 
 Usage::
 
@@ -87,11 +88,24 @@ def main(argv: list[str] | None = None) -> int:
               and min(h["policy_restart_objectives"][1:]) < h["policy_restart_objectives"][0])
     print(f"evaluations of J + dJ: {evals} in {iters} L-BFGS iterations ({evals / max(1, iters):.2f} per iteration), "
           f"{phases['policy_search'] / max(1, evals):.3f} s each; restarts run {restarts}, won {won}")
+    # iterations past convergence: how many iterations each search ran after its best objective first came
+    # within a relative tol of its final value
+    traces = [t for h in policy for t in h.get("policy_search_traces") or [] if t]
+    total_it = sum(len(t) for t in traces)
+    past = {}
+    for tol in (1e-3, 1e-4):
+        past[tol] = sum(len(t) - next(i for i, b in enumerate(t) if b - t[-1] <= tol * abs(t[-1])) - 1
+                        for t in traces)  # fmt: skip
+    if total_it:
+        share = {tol: 100 * n / total_it for tol, n in past.items()}
+        print(f"iterations after the objective came within 0.1 % of its final value: {past[1e-3]} of {total_it} "
+              f"({share[1e-3]:.0f} %); within 0.01 %: {past[1e-4]} ({share[1e-4]:.0f} %)")
     if args.json:
         args.json.write_text(json.dumps({"preset": args.preset, "seed": args.seed, "threads": torch.get_num_threads(),
                                          "search_workers": cfg.search_workers,
                                          "wall_s": total, "phases_s": phases, "evaluations": evals,
                                          "iterations": iters, "restarts": restarts, "restarts_won": won,
+                                         "iterations_past_0.1%": past[1e-3], "iterations_past_0.01%": past[1e-4],
                                          "run_dir": str(run_dir)}, indent=2))
     return 0
 

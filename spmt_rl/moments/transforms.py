@@ -6,8 +6,8 @@ Each returns ``(M, V, C)`` with ``C = cov[x, y]``, or with ``solved_cross=True``
 (Stein's lemma), so it exists for singular ``S`` (see :mod:`spmt_rl.moments.joining`). The kernels of
 the sine, sin/cos and saturating-cost transforms have hand-written backward passes
 (``torch.autograd.Function``; their plain autograd compositions are kept as ``_*_autograd`` references);
-the affine map and the joint are plain autograd. Where a covariance is a difference of nearly equal second moments (sines, cost
-variance) it is written with ``expm1`` so that ``cov = 0`` gives exactly zero.
+the affine map and the joint are plain autograd. Where a covariance is a difference of nearly equal
+second moments (sines, cost variance) it is written with ``expm1`` so that ``cov = 0`` gives exactly zero.
 """
 
 from __future__ import annotations
