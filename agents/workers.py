@@ -50,9 +50,14 @@ def chunks(n_targets: int, workers: int) -> list[slice]:
     return [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:], strict=True)]
 
 
-def _chunk_cost(prop: Propagator, start_mean, start_cov, targets: Tensor) -> Tensor:
-    """Summed expected cost over the horizon, summed over ``targets`` `(b, D)`: a scalar with a graph."""
-    return prop(start_mean, start_cov, targets).cost_means.sum()
+def _chunk_cost(prop: Propagator, start_mean, start_cov, targets: Tensor, params: list[Tensor]
+                ) -> tuple[Tensor, list[Tensor]]:
+    """The expected cost summed over the horizon and over ``targets`` `(b, D)`, and its gradient with
+    respect to ``params`` (zeros for a parameter it does not reach)."""
+    with torch.enable_grad():
+        loss = prop(start_mean, start_cov, targets).cost_means.sum()
+        grads = torch.autograd.grad(loss, params, allow_unused=True)
+    return loss.detach(), [torch.zeros_like(p) if g is None else g for p, g in zip(params, grads, strict=True)]
 
 
 def _put(conn, msg) -> None:
@@ -95,10 +100,8 @@ def _serve(conn, threads: int) -> None:
                 with torch.no_grad():
                     for p, v in zip(params, msg[1], strict=True):
                         p.copy_(v)
-                loss = _chunk_cost(prop, state["start_mean"], state["start_cov"], state["targets"])
-                grads = torch.autograd.grad(loss, params, allow_unused=True)
-                grads = [torch.zeros_like(p) if g is None else g for p, g in zip(params, grads, strict=True)]
-                _put(conn, ("ok", loss.detach(), grads))
+                loss, grads = _chunk_cost(prop, state["start_mean"], state["start_cov"], state["targets"], params)
+                _put(conn, ("ok", loss, grads))
         except Exception as e:  # noqa: BLE001 - every failure goes back to the agent's process
             try:
                 _put(conn, ("error", e, traceback.format_exc()))
@@ -183,12 +186,10 @@ class ObjectiveWorkers:
             values = [p.detach() for p in params]
             for conn in self._active:
                 self._send(conn, ("eval", values))
-            with torch.enable_grad():
-                loss = _chunk_cost(prop, start_mean, start_cov, local_targets)
-                grads = torch.autograd.grad(loss, params, allow_unused=True)
-            grads = [torch.zeros_like(p) if g is None else g for p, g in zip(params, grads, strict=True)]
-            loss = loss.detach()
-            replies = [self._recv(conn) for conn in self._active]  # every reply is read, even after a failure
+            try:
+                loss, grads = _chunk_cost(prop, start_mean, start_cov, local_targets, params)
+            finally:  # every reply is read, even after a failure here or there, so the next message pairs up
+                replies = [self._recv(conn) for conn in self._active]
             for reply in replies:
                 if reply[0] == "error":
                     raise reply[1]

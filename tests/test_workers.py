@@ -121,3 +121,26 @@ def test_search_workers_and_threads_must_be_positive_integers(small_agent, bad):
     for name in ("search_workers", "threads"):
         with pytest.raises((ValueError, TypeError), match=name):
             small_agent(**{name: bad})
+
+
+def test_a_failure_in_the_agents_own_chunk_leaves_the_workers_in_step(fitted, monkeypatch):
+    """The workers' replies are read even when the local chunk raises, so the next evaluation pairs up."""
+    import spmt_rl.agents.workers as W
+
+    agent = fitted
+    prop = agent._propagator()
+    params = [p for p in agent.policy.parameters() if p.requires_grad]
+    with ObjectiveWorkers(2, 1) as workers:
+        workers.setup(prop, agent.spec.start_mean, agent.spec.start_cov, agent.target_states)
+        good = workers.objective(params).item()
+        real = W._chunk_cost
+
+        def fail(*a, **k):
+            raise torch.linalg.LinAlgError("local failure")
+
+        monkeypatch.setattr(W, "_chunk_cost", fail)
+        with pytest.raises(torch.linalg.LinAlgError):
+            workers.objective(params)
+        monkeypatch.setattr(W, "_chunk_cost", real)
+        workers.setup(prop, agent.spec.start_mean, agent.spec.start_cov, agent.target_states)  # the next search
+        assert workers.objective(params).item() == good
