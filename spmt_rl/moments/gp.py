@@ -29,6 +29,7 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
+from spmt_rl.moments import _kernel
 from spmt_rl.moments import _validate as v
 from spmt_rl.moments._kernel import (
     Pairs,
@@ -319,13 +320,10 @@ def _moments(m: Tensor, s: Tensor, gp: PreparedGP, *, contract: Contract) -> tup
     is :class:`_GPMoments`, whose backward is written by hand; otherwise (factors that need gradients,
     as an RBF policy's, or the autograd reference) the composition :func:`_moments_composed`."""
     wants_grad = torch.is_grad_enabled() and (m.requires_grad or s.requires_grad)
-    if wants_grad and contract is _kernel_contract and not any(isinstance(t, Tensor) and t.requires_grad
+    if wants_grad and contract is _kernel.contract and not any(isinstance(t, Tensor) and t.requires_grad
                                                                for t in gp):
         return _GPMoments.apply(m, s, gp)
     return _moments_composed(m, s, gp, contract=contract)
-
-
-_kernel_contract = contract
 
 
 def _moments_composed(m: Tensor, s: Tensor, gp: PreparedGP, *, contract: Contract
@@ -334,12 +332,17 @@ def _moments_composed(m: Tensor, s: Tensor, gp: PreparedGP, *, contract: Contrac
     nu = gp.support[None] - m[:, None, :]  # (B, N, D)
     mu, cs = _mean_terms(nu, s, gp.beta, gp.inv_l, gp.log_sv)
     p, r = _pair_factors(nu, s, gp)
-    e = gp.beta.shape[0]
-    out1, out2 = contract(p, r, gp.beta_a, gp.beta_b, gp.inv_kernel, e, symmetric_diagonal=True)
+    out1, out2 = contract(p, r, gp.beta_a, gp.beta_b, gp.inv_kernel, gp.beta.shape[0], symmetric_diagonal=True)
+    return mu, _variance(out1, out2, mu, gp), cs
+
+
+def _variance(out1: Tensor, out2: Tensor, mu: Tensor, gp: PreparedGP) -> Tensor:
+    """``V (B, E, E) = E[f f^T] - M M^T`` (plus ``diag(s^2 - out2)`` with model uncertainty) from the
+    contraction's ``out1 (K, B)``, ``out2 (E, B)`` and the mean ``mu (B, E)``."""
     var = out1.mT[:, gp.pair_of] - mu[:, :, None] * mu[:, None, :]
     if gp.inv_kernel is not None:
         var = var + torch.diag_embed(gp.signal_var - out2.mT)
-    return mu, var, cs
+    return var
 
 
 def _mean_terms(nu: Tensor, s: Tensor, beta: Tensor, inv_l: Tensor, log_sv: Tensor) -> tuple[Tensor, Tensor]:
@@ -349,6 +352,13 @@ def _mean_terms(nu: Tensor, s: Tensor, beta: Tensor, inv_l: Tensor, log_sv: Tens
     ``B_a = L L^T = I + L_a^{-1/2} S L_a^{-1/2}`` and ``nut_ai = L_a^{-1/2} nu_i``;
     ``S^{-1} C_a = L_a^{-1/2} B_a^{-1} sum_i beta_ai q_ai nut_ai``.
     """
+    mu, ct, *_ = _mean_parts(nu, s, beta, inv_l, log_sv)
+    return mu, (ct * inv_l).mT
+
+
+def _mean_parts(nu: Tensor, s: Tensor, beta: Tensor, inv_l: Tensor, log_sv: Tensor):
+    """:func:`_mean_terms` with what its backward reuses: ``(mu (B, E), ct (B, E, D) = B_a^{-1} t_a,
+    chol (B, E, D, D), nut (B, E, N, D), bq (B, E, N), t (B, E, D))``; ``S^{-1} C = (ct L_a^{-1/2})^T``."""
     d = s.shape[-1]
     eye = torch.eye(d, dtype=s.dtype, device=s.device)
     chol = torch.linalg.cholesky(eye + s[:, None] * (inv_l[:, :, None] * inv_l[:, None, :]))  # (B, E, D, D)
@@ -357,8 +367,8 @@ def _mean_terms(nu: Tensor, s: Tensor, beta: Tensor, inv_l: Tensor, log_sv: Tens
     half_logdet = torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)  # (B, E)
     bq = beta * torch.exp(log_sv[:, None] - half_logdet[..., None] - 0.5 * w.square().sum(-2))  # (B, E, N)
     t = (bq[..., None, :] @ nut)[..., 0, :]  # (B, E, D)
-    cs = torch.cholesky_solve(t[..., None], chol)[..., 0] * inv_l  # (B, E, D)
-    return bq.sum(-1), cs.mT
+    ct = torch.cholesky_solve(t[..., None], chol)[..., 0]  # (B, E, D)
+    return bq.sum(-1), ct, chol, nut, bq, t
 
 
 def _pair_factors(nu: Tensor, s: Tensor, gp: PreparedGP) -> tuple[Tensor, Tensor]:
@@ -372,6 +382,12 @@ def _pair_factors(nu: Tensor, s: Tensor, gp: PreparedGP) -> tuple[Tensor, Tensor
     Returns:
         ``p = [P, alpha]``, ``r = [R, gamma]``: `(K, B, N, D + 1)`.
     """
+    return _pair_parts(nu, s, gp)[:2]
+
+
+def _pair_parts(nu: Tensor, s: Tensor, gp: PreparedGP):
+    """:func:`_pair_factors` with what its backward reuses: ``(p, r, g (K, B, D, D), u (E, B, N, D),
+    ua, ub, uag = ua G, ubg = ub G)`` (the last four `(K, B, N, D)`)."""
     ia, ib = gp.pair_a, gp.pair_b
     d = s.shape[-1]
     eye = torch.eye(d, dtype=s.dtype, device=s.device)
@@ -383,10 +399,12 @@ def _pair_factors(nu: Tensor, s: Tensor, gp: PreparedGP) -> tuple[Tensor, Tensor
     u = nu * gp.inv_l2[:, None, None, :]  # (E, B, N, D)
     logk = gp.log_sv[:, None, None] - 0.5 * (nu * u).sum(-1)  # (E, B, N)
     ua, ub = u[ia], u[ib]
-    uag = ua @ g
+    uag, ubg = ua @ g, ub @ g
     alpha = logk[ia] + 0.5 * (uag * ua).sum(-1) - 0.5 * logdet[..., None]
-    gamma = logk[ib] + 0.5 * ((ub @ g) * ub).sum(-1)
-    return torch.cat([uag, alpha[..., None]], -1), torch.cat([ub, gamma[..., None]], -1)
+    gamma = logk[ib] + 0.5 * (ubg * ub).sum(-1)
+    p = torch.cat([uag, alpha[..., None]], -1)
+    r = torch.cat([ub, gamma[..., None]], -1)
+    return p, r, g, u, ua, ub, uag, ubg
 
 
 class _GPMoments(torch.autograd.Function):
@@ -407,48 +425,20 @@ class _GPMoments(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, m: Tensor, s: Tensor, gp: PreparedGP):
-        d = s.shape[-1]
-        e = gp.beta.shape[0]
-        eye = torch.eye(d, dtype=s.dtype, device=s.device)
         nu = gp.support[None] - m[:, None, :]  # (B, N, D)
-        # mean terms
-        il = gp.inv_l
-        chol = torch.linalg.cholesky(eye + s[:, None] * (il[:, :, None] * il[:, None, :]))  # (B, E, D, D)
-        nut = nu[:, None] * il[None, :, None, :]  # (B, E, N, D)
-        w = torch.linalg.solve_triangular(chol, nut.mT, upper=False)  # (B, E, D, N)
-        half_logdet = torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)  # (B, E)
-        bq = gp.beta * torch.exp(gp.log_sv[:, None] - half_logdet[..., None] - 0.5 * w.square().sum(-2))
-        t = (bq[..., None, :] @ nut)[..., 0, :]  # (B, E, D)
-        ct = torch.cholesky_solve(t[..., None], chol)[..., 0]  # C_a t_a
-        mu = bq.sum(-1)
-        # pair factors
-        ia, ib = gp.pair_a, gp.pair_b
-        psp = s * gp.pp[:, None]  # (K, B, D, D)
-        chol2 = torch.linalg.cholesky(eye + psp)
-        logdet = 2 * torch.log(torch.diagonal(chol2, dim1=-2, dim2=-1)).sum(-1)  # (K, B)
-        gt = torch.cholesky_solve(psp, chol2)
-        g = 0.5 * (gt + gt.mT) / gp.pp[:, None]  # (K, B, D, D)
-        u = nu * gp.inv_l2[:, None, None, :]  # (E, B, N, D)
-        logk = gp.log_sv[:, None, None] - 0.5 * (nu * u).sum(-1)  # (E, B, N)
-        ua, ub = u[ia], u[ib]
-        uag, ubg = ua @ g, ub @ g
-        alpha = logk[ia] + 0.5 * (uag * ua).sum(-1) - 0.5 * logdet[..., None]
-        gamma = logk[ib] + 0.5 * (ubg * ub).sum(-1)
-        p = torch.cat([uag, alpha[..., None]], -1)
-        r = torch.cat([ub, gamma[..., None]], -1)
-        out1, out2, uv, uvw, f = contract_forward(p, r, gp.beta_a, gp.beta_b, gp.inv_kernel, e, True, True)
-        var = out1.mT[:, gp.pair_of] - mu[:, :, None] * mu[:, None, :]
-        if gp.inv_kernel is not None:
-            var = var + torch.diag_embed(gp.signal_var - out2.mT)
+        mu, ct, chol, nut, bq, t = _mean_parts(nu, s, gp.beta, gp.inv_l, gp.log_sv)
+        p, r, g, u, ua, ub, uag, ubg = _pair_parts(nu, s, gp)
+        out1, out2, uv, uvw, f = contract_forward(p, r, gp.beta_a, gp.beta_b, gp.inv_kernel, gp.beta.shape[0],
+                                                  True, True)  # fmt: skip
         ctx.f = f
         ctx.gp = gp
-        ctx.save_for_backward(chol, nut, bq, t, ct, mu, g, u, ua, ub, uag, ubg, uv, uvw)
-        return mu, var, (ct * il).mT
+        ctx.save_for_backward(chol, nut, bq, t, mu, g, u, ua, ub, uag, ubg, uv, uvw)
+        return mu, _variance(out1, out2, mu, gp), (ct * gp.inv_l).mT
 
     @staticmethod
     @once_differentiable
     def backward(ctx, g_mu: Tensor, g_var: Tensor, g_cs: Tensor):
-        chol, nut, bq, t, ct, mu, g, u, ua, ub, uag, ubg, uv, uvw = ctx.saved_tensors
+        chol, nut, bq, t, mu, g, u, ua, ub, uag, ubg, uv, uvw = ctx.saved_tensors
         gp = ctx.gp
         bsz, e, n, d = nut.shape
         k_pairs = gp.beta_a.shape[0]
