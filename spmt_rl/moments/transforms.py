@@ -85,12 +85,19 @@ def sin_core(mi: Tensor, sii: Tensor, sc: Tensor) -> tuple[Tensor, Tensor, Tenso
     return _SinMoments.apply(mi, sii, sc)
 
 
+def _sin_forward(mi: Tensor, sii: Tensor, sc: Tensor):
+    """The forward of :func:`sin_core` and the blocks the backward reuses."""
+    e, hp, hm, dm, sm = _angle_stats(mi, sii)
+    cd, cs_ = torch.cos(dm), torch.cos(sm)
+    sin_m, cos_m = torch.sin(mi), torch.cos(mi)
+    w = hp * cd - hm * cs_
+    out = (sc * e * sin_m, (sc[:, None] * sc[None, :]) * w, sc * e * cos_m)
+    return out, (e, hp, hm, cd, cs_, w, sin_m, cos_m, dm, sm)
+
+
 def _sin_core_autograd(mi: Tensor, sii: Tensor, sc: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """:func:`sin_core` with gradients from autograd (the reference of its hand-written backward)."""
-    e, hp, hm, dm, sm = _angle_stats(mi, sii)
-    mu = sc * e * torch.sin(mi)
-    var = (sc[:, None] * sc[None, :]) * (hp * torch.cos(dm) - hm * torch.cos(sm))
-    return mu, var, sc * e * torch.cos(mi)
+    return _sin_forward(mi, sii, sc)[0]
 
 
 def sat_core(mi: Tensor, sii: Tensor, sc: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -167,13 +174,9 @@ class _SinMoments(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, mi: Tensor, sii: Tensor, sc: Tensor):
-        e, hp, hm, dm, sm = _angle_stats(mi, sii)
-        cd, cs_ = torch.cos(dm), torch.cos(sm)
-        sin_m, cos_m = torch.sin(mi), torch.cos(mi)
-        w = hp * cd - hm * cs_
-        scale = sc[:, None] * sc[None, :]
-        ctx.save_for_backward(sii, sc, e, hp, hm, cd, cs_, w, sin_m, cos_m, dm, sm)
-        return sc * e * sin_m, scale * w, sc * e * cos_m
+        out, saved = _sin_forward(mi, sii, sc)
+        ctx.save_for_backward(sii, sc, *saved)
+        return out
 
     @staticmethod
     @once_differentiable
@@ -189,7 +192,7 @@ class _SinMoments(torch.autograd.Function):
         if ctx.needs_input_grad[2]:
             gw = g_var * w
             g_sc = e * (g_mu * sin_m + g_jac * cos_m) + (gw * sc[None, :]).sum(-1) + (gw * sc[:, None]).sum(-2)
-            g_sc = g_sc.reshape(-1, sc.shape[-1]).sum(0).reshape(sc.shape) if g_sc.dim() > sc.dim() else g_sc
+            g_sc = _unbroadcast(g_sc, sc.shape)
         return g_m, g_s, g_sc
 
 
