@@ -59,6 +59,10 @@ def _xi(*diag: float) -> list[list[float]]:
 _FIVE = [[-1.0], [-0.5], [0.0], [0.5], [1.0]]
 # 150 L-BFGS iterations per policy search, as PILCO's cart-pole; one restart per search (see docs/history.md)
 _CARTPOLE_SEARCH = dict(policy_iters=150, policy_restarts=1)
+# with five targets, restarts only in the first four policy trials: in the tracked five-target runs no
+# later restart ever won (the skipped perturbations are still drawn, so a run whose later restarts would
+# have lost is unchanged bit for bit); single-target controllers keep them, theirs won as late as trial 8
+_FIVE_TARGET_SEARCH = dict(_CARTPOLE_SEARCH, restart_trials=4)
 # each policy search shared by two processes of one thread (two cores), the training targets split
 # between them; a single-target controller (Exp. 3) has nothing to split and runs in one process
 _TWO_CORES = dict(search_workers=2, threads=1)
@@ -70,11 +74,11 @@ PRESETS: dict[str, Preset] = {
         description="one target (tau = 0), 15 trials",
     ),
     "cartpole-exp1": Preset(
-        "SPMTCartPole-v0", AgentConfig(_FIVE, _xi(0.1**2, 0, 0, 0), **_CARTPOLE_SEARCH, **_TWO_CORES), trials=20,
+        "SPMTCartPole-v0", AgentConfig(_FIVE, _xi(0.1**2, 0, 0, 0), **_FIVE_TARGET_SEARCH, **_TWO_CORES), trials=20,
         description="Experiment 1: five targets, Xi = diag(0.1^2, 0, 0, 0), 20 trials",
     ),
     "cartpole-exp2": Preset(
-        "SPMTCartPole-v0", AgentConfig(_FIVE, _xi(0, 0, 0, 0), **_CARTPOLE_SEARCH, **_TWO_CORES), trials=20,
+        "SPMTCartPole-v0", AgentConfig(_FIVE, _xi(0, 0, 0, 0), **_FIVE_TARGET_SEARCH, **_TWO_CORES), trials=20,
         description="Experiment 2: five targets, Xi = 0, 20 trials",
     ),
     "cartpole-exp3": Preset(

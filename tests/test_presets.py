@@ -13,22 +13,26 @@ from spmt_rl.experiments.presets import PRESETS, TEST_BLOCKS, TOWER_XY, TRAIN_BL
 
 def test_cartpole_presets_are_the_papers_experiments_with_one_search_setting():
     """Experiments 1-3 (paper section 5.1): the same five targets and budgets as the paper, Xi only in
-    Experiment 1, and one policy-search setting for all three, so that their comparison is fair."""
+    Experiment 1, and one policy-search setting for all three, so that their comparison is fair (the
+    single-target controllers keep their restarts in every trial, where those still win)."""
     e1, e2, e3 = (PRESETS[f"cartpole-exp{k}"] for k in (1, 2, 3))
     for p in (e1, e2, e3):
         assert p.env_id == "SPMTCartPole-v0" and p.agent.policy == "rbf" and p.agent.horizon is None
         assert sorted(p.agent.training_targets) == [[-1.0], [-0.5], [0.0], [0.5], [1.0]]
-        assert replace(p.agent, target_cov=None) == replace(e1.agent, target_cov=None)  # only Xi differs
+        # only Xi differs, and the restarts (a single target keeps them in every trial)
+        assert replace(p.agent, target_cov=None, restart_trials=None) == replace(e1.agent, target_cov=None,
+                                                                                 restart_trials=None)
         assert p.env_kwargs == {}
     np.testing.assert_array_equal(e1.agent.target_cov, np.diag([0.1**2, 0.0, 0.0, 0.0]))
     np.testing.assert_array_equal(e2.agent.target_cov, np.zeros((4, 4)))
     np.testing.assert_array_equal(e3.agent.target_cov, np.zeros((4, 4)))
     assert (e1.trials, e2.trials, e3.trials) == (20, 20, 10)
     assert not e1.independent and not e2.independent and e3.independent
-    # the search setting: 150 L-BFGS iterations and one restart, each search shared by two one-thread
-    # processes; everything else the agent's defaults
+    # the search setting: 150 L-BFGS iterations and one restart (five targets: in the first four policy
+    # trials only), each search shared by two one-thread processes; everything else the agent's defaults
     assert e1.agent == AgentConfig(e1.agent.training_targets, e1.agent.target_cov, policy_iters=150,
-                                   policy_restarts=1, search_workers=2, threads=1)  # fmt: skip
+                                   policy_restarts=1, restart_trials=4, search_workers=2, threads=1)  # fmt: skip
+    assert e3.agent.policy_restarts == 1 and e3.agent.restart_trials is None
     # the horizon is the env's time limit, 40 steps = 4 s, as in the paper
     assert SPMTPILCO.from_config(make_env(e1.env_id), e1.agent, progress=False).config.horizon == 40
 
