@@ -24,7 +24,7 @@ def ext(monkeypatch):
     monkeypatch.delenv(_kernel.NO_EXTENSION_ENV, raising=False)
     if not _kernel.extension_available():
         pytest.skip("the C++ extension could not be built here (no compiler or ninja?); see the logged warning")
-    return _kernel._extension()
+    return _kernel._extension().forward
 
 
 def _inputs(k, bsz, n, d, e, symmetric=False, seed=0):
@@ -197,3 +197,142 @@ def test_exp2_accuracy_and_special_values(ext):
     tiny = torch.finfo(F64).tiny
     err = (got[ok] - ref[ok]).abs() / ref[ok].clamp_min(tiny)  # relative, absolute in ulps of tiny below
     assert err.max().item() <= 4.5e-16, err.max().item()
+
+
+# ----------------------------------------------------------------------------- the rows of GP moment matching
+def _rows_inputs(n, d, e, bsz, seed=0):
+    """A prepared GP (``E`` outputs on ``N`` points in ``D`` dims), means ``(B, D)``, ``G`` and ``log|T|``."""
+    from spmt_rl.moments import gp as G
+
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(n, d, generator=g, dtype=F64)
+    beta = torch.randn(e, n, generator=g, dtype=F64)
+    gp = G.prepare_gp(x, beta, 0.5 + torch.rand(e, d, generator=g, dtype=F64),
+                      0.5 + torch.rand(e, generator=g, dtype=F64), None)  # fmt: skip
+    m = 0.3 * torch.randn(bsz, d, generator=g, dtype=F64)
+    a = 0.4 * torch.randn(bsz, d, d, generator=g, dtype=F64)
+    gm, logdet = G._pair_matrices(a @ a.mT, gp)
+    return gp, m, gm, logdet, g
+
+
+ROW_SHAPES = [(1, 1, 1, 1), (7, 3, 2, 2), (40, 6, 4, 3), (9, 15, 3, 1)]  # (N, D, E, B); D + 1 up to 16
+
+
+@pytest.mark.parametrize("shape", ROW_SHAPES)
+def test_pair_rows_equal_the_torch_rows(ext, shape):
+    from spmt_rl.moments import gp as G
+
+    n, d, e, bsz = shape
+    gp, m, gm, logdet, _ = _rows_inputs(n, d, e, bsz)
+    rows = _kernel.gp_rows_extension(d, m).pair_rows
+    p, r = rows(gp.support, m, gp.inv_l2, gp.log_sv, gm, logdet, gp.pair_a, gp.pair_b)
+    p_ref, r_ref, *_ = G._pair_rows(gp.support[None] - m[:, None], gm, logdet, gp)
+    _assert_near(p, p_ref, 1e-14)
+    _assert_near(r, r_ref, 1e-14)
+
+
+@pytest.mark.parametrize("shape", ROW_SHAPES)
+@pytest.mark.parametrize("with_w", [True, False])
+def test_pair_rows_backward_equals_the_torch_backward(ext, shape, with_w):
+    """The C++ backward of the rows and the contraction against the torch one, for arbitrary incoming
+    gradients and products (the backward is linear in both)."""
+    from spmt_rl.moments import gp as G
+
+    n, d, e, bsz = shape
+    gp, m, gm, logdet, g = _rows_inputs(n, d, e, bsz, seed=1)
+    k = gp.beta_a.shape[0]
+    f = _kernel._padded(d + 1)
+    g_out1 = torch.randn(bsz, k, generator=g, dtype=F64)
+    g_out2 = torch.randn(e, bsz, generator=g, dtype=F64) if with_w else None
+    uv = torch.randn(k, bsz, 2 * f, n, generator=g, dtype=F64)
+    uvw = torch.randn(e, bsz, 2 * f, n, generator=g, dtype=F64) if with_w else None
+    ops = _kernel.gp_rows_extension(d, m)
+    rows, backward = ops.pair_rows, ops.pair_rows_backward
+    p, _ = rows(gp.support, m, gp.inv_l2, gp.log_sv, gm, logdet, gp.pair_a, gp.pair_b)
+    gnu, g_g, g_ld = backward(gp.support, m, gp.inv_l2, gm, p, g_out1.mT.contiguous(), g_out2, gp.beta_a,
+                              gp.beta_b, uv, uvw, gp.pair_a, gp.pair_b, e, f)  # fmt: skip
+    _, _, *saved = G._pair_rows(gp.support[None] - m[:, None], gm, logdet, gp)
+    ref_m, ref_g, ref_ld = G._pair_rows_backward(g_out1, g_out2, uv, uvw, gm, *saved, gp, e, f, d)
+    _assert_near(-gnu.sum(0), ref_m, 1e-13)
+    _assert_near(g_g, ref_g, 1e-13)
+    _assert_near(g_ld, ref_ld, 1e-13)
+
+
+@pytest.mark.parametrize("shape", ROW_SHAPES)
+def test_mean_rows_and_their_backward_equal_the_torch_ones(ext, shape):
+    from spmt_rl.moments import gp as G
+
+    n, d, e, bsz = shape
+    gp, m, _, _, g = _rows_inputs(n, d, e, bsz, seed=4)
+    a = 0.4 * torch.randn(bsz, d, d, generator=g, dtype=F64)
+    chol = G._mean_chol(a @ a.mT, gp.inv_l)
+    ops = _kernel.gp_rows_extension(d, m)
+    mu, t, bq = ops.mean_rows(gp.support, m, gp.inv_l, gp.log_sv, gp.beta, chol)
+    mu_ref, t_ref, nut, bq_ref = G._mean_rows(gp.support[None] - m[:, None], chol, gp.beta, gp.inv_l, gp.log_sv)
+    for got, ref in ((mu, mu_ref), (t, t_ref), (bq, bq_ref)):
+        _assert_near(got, ref, 1e-13)
+    ci = torch.cholesky_inverse(chol)
+    g_t, g_mu = torch.randn(bsz, e, d, generator=g, dtype=F64), torch.randn(bsz, e, generator=g, dtype=F64)
+    got = ops.mean_rows_backward(gp.support, m, gp.inv_l, ci, bq, g_t, g_mu)
+    for a_, b_ in zip(got, G._mean_rows_backward(nut, ci, bq, g_t, g_mu, gp.inv_l), strict=True):
+        _assert_near(a_, b_, 1e-13)
+
+
+def test_gp_moments_with_the_c_rows_equal_the_torch_rows(ext, monkeypatch):
+    """GP moment matching and its gradient, with the rows in C++ and in torch."""
+    from spmt_rl.moments import gp as G
+
+    gp, m, _, _, g = _rows_inputs(30, 6, 4, 3, seed=2)
+    gp = G.prepare_gp(gp.support, gp.beta, gp.lengthscales, gp.signal_var,
+                      0.01 * torch.eye(30, dtype=F64).expand(4, 30, 30).contiguous())  # fmt: skip
+    a = 0.3 * torch.randn(3, 6, 6, generator=g, dtype=F64)
+    s = a @ a.mT
+    weights = [torch.randn(sh, generator=g, dtype=F64) for sh in ((3, 4), (3, 4, 4), (3, 6, 4))]
+
+    def run():
+        mm, ss = m.clone().requires_grad_(), s.clone().requires_grad_()
+        outs = G.gp_moments_prepared(mm, ss, gp, solved_cross=True)
+        sum((w * o).sum() for w, o in zip(weights, outs, strict=True)).backward()
+        return [o.detach() for o in outs] + [mm.grad, ss.grad]
+
+    with_c = run()
+    monkeypatch.setattr(_kernel, "gp_rows_extension", lambda *a: None)
+    with_torch = run()
+    for a, b in zip(with_c, with_torch, strict=True):
+        _assert_near(a, b, 1e-13)
+
+
+def test_pair_rows_bitwise_equal_for_one_and_two_threads(ext):
+    gp, m, gm, logdet, g = _rows_inputs(50, 6, 4, 3, seed=3)
+    k, f = gp.beta_a.shape[0], _kernel._padded(7)
+    g1, g2 = torch.randn(k, 3, generator=g, dtype=F64), torch.randn(4, 3, generator=g, dtype=F64)
+    uv, uvw = torch.randn(k, 3, 2 * f, 50, generator=g, dtype=F64), torch.randn(4, 3, 2 * f, 50, generator=g, dtype=F64)
+    ops = _kernel.gp_rows_extension(6, m)
+    rows, backward = ops.pair_rows, ops.pair_rows_backward
+    threads = torch.get_num_threads()
+    results = []
+    try:
+        for t in (1, 2, 1, 2):
+            torch.set_num_threads(t)
+            p, r = rows(gp.support, m, gp.inv_l2, gp.log_sv, gm, logdet, gp.pair_a, gp.pair_b)
+            results.append((p, r, *backward(gp.support, m, gp.inv_l2, gm, p, g1, g2, gp.beta_a, gp.beta_b, uv, uvw,
+                                             gp.pair_a, gp.pair_b, 4, f)))  # fmt: skip
+    finally:
+        torch.set_num_threads(threads)
+    for other in results[1:]:
+        for a, b in zip(results[0], other, strict=True):
+            assert torch.equal(a, b)
+
+
+def test_pair_rows_reject_bad_inputs(ext):
+    gp, m, gm, logdet, _ = _rows_inputs(5, 3, 2, 2)
+    rows = _kernel.gp_rows_extension(3, m).pair_rows
+    with pytest.raises(RuntimeError, match="pair index out of range"):
+        rows(gp.support, m, gp.inv_l2, gp.log_sv, gm, logdet, gp.pair_a, gp.pair_b + 5)
+    with pytest.raises(RuntimeError, match=r"g must be \(K, B, D, D\)"):
+        rows(gp.support, m, gp.inv_l2, gp.log_sv, gm[:, :1], logdet, gp.pair_a, gp.pair_b)
+    with pytest.raises(RuntimeError, match="float64"):
+        rows(gp.support.float(), m, gp.inv_l2, gp.log_sv, gm, logdet, gp.pair_a, gp.pair_b)
+    # what the C++ rows do not take goes to the torch rows
+    assert _kernel.gp_rows_extension(3, m.float()) is None and _kernel.gp_rows_extension(15, m) is not None
+    assert _kernel.gp_rows_extension(16, m) is None

@@ -153,8 +153,12 @@ def _gp_composed(m, s, gp, solved_cross):
 
 @pytest.mark.parametrize("with_w", [True, False])
 @pytest.mark.parametrize("solved_cross", [True, False])
-def test_gp_moments_backward_equals_autograd_of_the_composition(with_w, solved_cross):
-    from spmt_rl.moments import gp_moments_prepared
+@pytest.mark.parametrize("rows", ["c++ if built", "torch"])
+def test_gp_moments_backward_equals_autograd_of_the_composition(with_w, solved_cross, rows, monkeypatch):
+    from spmt_rl.moments import _kernel, gp_moments_prepared
+
+    if rows == "torch":
+        monkeypatch.setattr(_kernel, "gp_rows_extension", lambda *a: None)
 
     g = torch.Generator().manual_seed(6)
     gp = _prepared_gp(g, with_w=with_w)
@@ -163,8 +167,9 @@ def test_gp_moments_backward_equals_autograd_of_the_composition(with_w, solved_c
     weights = [torch.randn(o.shape, generator=g, dtype=F64) for o in outs]
     o1, g1 = _grads(lambda a, b: gp_moments_prepared(a, b, gp, solved_cross=solved_cross), [m, s], weights)
     o2, g2 = _grads(lambda a, b: _gp_composed(a, b, gp, solved_cross), [m, s], weights)
-    for a, b in zip(o1, o2, strict=True):
-        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    for a, b in zip(o1, o2, strict=True):  # the same formulas; the C++ rows (if built) round differently,
+        # and V = E[f f^T] - M M^T cancels
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-13 * b.abs().max().item())
     for a, b in zip(g1, g2, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-14 * b.abs().max().item())
 

@@ -527,10 +527,305 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> exp_pair_forward(
   return {out1, out2, uv, uvw};
 }
 
+// ---- The rows p, r of GP moment matching's output pairs, and their backward -------------------------------
+// (spmt_rl.moments.gp._pair_parts in torch operations). For pair k = (a, b), batch element t and support point
+// i, with nu_i = X_i - m_t, u_a = L_a^{-1} nu_i (L_a^{-1} = diag(inv_l2_a)), log k_a = log s_a^2 - nu_i . u_a / 2
+// and the symmetric G = g[k, t]:
+//     p_i = [G u_a, log k_a - logdet[k, t] / 2 + u_a . G u_a / 2],   r_i = [u_b, log k_b + u_b . G u_b / 2].
+// Every unit (k, t) is O(N D^2) work and is computed whole by one thread: bitwise the same for any thread count.
+
+struct RowArgs {
+  const double *x, *m, *il2, *lsv, *g;
+  const int64_t *ia, *ib;
+  int64_t bsz, n, d;
+};
+
+void check_rows_args(const at::Tensor& x, const at::Tensor& m, const at::Tensor& il2, const at::Tensor& g,
+                     const at::Tensor& ia, const at::Tensor& ib, const char* name) {
+  for (const at::Tensor* t : {&x, &m, &il2, &g})
+    TORCH_CHECK(t->scalar_type() == at::kDouble && t->device().is_cpu() && t->is_contiguous(), name,
+                ": float64 contiguous CPU tensors only");
+  TORCH_CHECK(ia.scalar_type() == at::kLong && ib.scalar_type() == at::kLong && ia.is_contiguous() &&
+                  ib.is_contiguous() && ia.dim() == 1 && ib.sizes() == ia.sizes(),
+              name, ": pair_a, pair_b must be contiguous int64 (K,)");
+  TORCH_CHECK(x.dim() == 2 && m.dim() == 2 && m.size(1) == x.size(1) && il2.dim() == 2 && il2.size(1) == x.size(1),
+              name, ": support (N, D), mean (B, D), inv_l2 (E, D)");
+  const int64_t d = x.size(1), k = ia.size(0);
+  TORCH_CHECK(d >= 1 && d < MAX_C, name, ": D must be in [1, ", MAX_C - 1, "]");
+  TORCH_CHECK(g.dim() == 4 && g.size(0) == k && g.size(1) == m.size(0) && g.size(2) == d && g.size(3) == d, name,
+              ": g must be (K, B, D, D)");
+  const int64_t e = il2.size(0), *pa = ia.data_ptr<int64_t>(), *pb = ib.data_ptr<int64_t>();
+  for (int64_t j = 0; j < k; ++j)
+    TORCH_CHECK(pa[j] >= 0 && pa[j] < e && pb[j] >= 0 && pb[j] < e, name, ": pair index out of range");
+}
+
+// G v for the symmetric D x D matrix G (row-major).
+inline void sym_mv(const double* G, const double* v, double* out, int d) {
+  for (int c = 0; c < d; ++c) {
+    double acc = 0.0;
+    for (int j = 0; j < d; ++j) acc += G[c * d + j] * v[j];
+    out[c] = acc;
+  }
+}
+
+// (p, r), each (K, B, N, D + 1), from support (N, D), mean (B, D), inv_l2 (E, D), log_sv (E,), g (K, B, D, D),
+// logdet (K, B) and the pairs' outputs pair_a, pair_b (K,).
+std::tuple<at::Tensor, at::Tensor> pair_rows(const at::Tensor& support, const at::Tensor& mean, const at::Tensor& inv_l2,
+                                             const at::Tensor& log_sv, const at::Tensor& g, const at::Tensor& logdet,
+                                             const at::Tensor& pair_a, const at::Tensor& pair_b) {
+  const auto x = support.contiguous(), m = mean.contiguous(), il2 = inv_l2.contiguous(), gc = g.contiguous();
+  const auto lsv = log_sv.contiguous(), ld = logdet.contiguous(), ia = pair_a.contiguous(), ib = pair_b.contiguous();
+  check_rows_args(x, m, il2, gc, ia, ib, "pair_rows");
+  const int64_t k_pairs = ia.size(0), bsz = m.size(0), n = x.size(0), d = x.size(1), c = d + 1;
+  TORCH_CHECK(lsv.scalar_type() == at::kDouble && lsv.dim() == 1 && lsv.size(0) == il2.size(0) &&
+                  ld.scalar_type() == at::kDouble && ld.sizes() == at::IntArrayRef({k_pairs, bsz}),
+              "pair_rows: log_sv must be float64 (E,), logdet float64 (K, B)");
+  auto p = at::empty({k_pairs, bsz, n, c}, x.options()), r = at::empty({k_pairs, bsz, n, c}, x.options());
+  const double *xp = x.data_ptr<double>(), *mp = m.data_ptr<double>(), *lp = il2.data_ptr<double>();
+  const double *sp = lsv.data_ptr<double>(), *gp = gc.data_ptr<double>(), *ldp = ld.data_ptr<double>();
+  const int64_t *pa = ia.data_ptr<int64_t>(), *pb = ib.data_ptr<int64_t>();
+  double *po = p.data_ptr<double>(), *ro = r.data_ptr<double>();
+  at::parallel_for(0, k_pairs * bsz, 1, [&](int64_t u0, int64_t u1) {
+    for (int64_t unit = u0; unit < u1; ++unit) {
+      const int64_t k = unit / bsz, t = unit % bsz, a = pa[k], b = pb[k];
+      const double *G = gp + unit * d * d, *la = lp + a * d, *lb = lp + b * d, *mt = mp + t * d;
+      const double half_ld = 0.5 * ldp[unit];
+      double nu[MAX_C], ua[MAX_C], ub[MAX_C], uag[MAX_C], ubg[MAX_C];
+      for (int64_t i = 0; i < n; ++i) {
+        double qa = 0.0, qb = 0.0;
+        for (int j = 0; j < d; ++j) {
+          nu[j] = xp[i * d + j] - mt[j];
+          ua[j] = nu[j] * la[j], ub[j] = nu[j] * lb[j];
+          qa += nu[j] * ua[j], qb += nu[j] * ub[j];
+        }
+        sym_mv(G, ua, uag, int(d));
+        sym_mv(G, ub, ubg, int(d));
+        double ga = 0.0, gb = 0.0;
+        for (int j = 0; j < d; ++j) ga += uag[j] * ua[j], gb += ubg[j] * ub[j];
+        double *pi = po + (unit * n + i) * c, *ri = ro + (unit * n + i) * c;
+        for (int j = 0; j < d; ++j) pi[j] = uag[j], ri[j] = ub[j];
+        pi[d] = (sp[a] - 0.5 * qa) + 0.5 * ga - half_ld;
+        ri[d] = (sp[b] - 0.5 * qb) + 0.5 * gb;
+      }
+    }
+  });
+  return {p, r};
+}
+
+// The backward of pair_rows composed with exp_pair_forward's backward, for the gradients g1 (K, B) of out1 and
+// g2 (E, B) of out2 (optional): (sum over i of d/dnu_i (K, B, D), d/dg (K, B, D, D), d/dlogdet (K, B)). uv, uvw
+// are exp_pair_forward's products; p, r are pair_rows' outputs (p[..., :D] = G u_a; r[..., :D] = u_b).
+std::tuple<at::Tensor, at::Tensor, at::Tensor> pair_rows_backward(
+    const at::Tensor& support, const at::Tensor& mean, const at::Tensor& inv_l2, const at::Tensor& g,
+    const at::Tensor& p, const at::Tensor& g1, const std::optional<at::Tensor>& g2, const at::Tensor& beta_a,
+    const at::Tensor& beta_b, const at::Tensor& uv, const std::optional<at::Tensor>& uvw, const at::Tensor& pair_a,
+    const at::Tensor& pair_b, int64_t e, int64_t f) {
+  const auto x = support.contiguous(), m = mean.contiguous(), il2 = inv_l2.contiguous(), gc = g.contiguous();
+  const auto ia = pair_a.contiguous(), ib = pair_b.contiguous();
+  check_rows_args(x, m, il2, gc, ia, ib, "pair_rows_backward");
+  const int64_t k_pairs = ia.size(0), bsz = m.size(0), n = x.size(0), d = x.size(1), c = d + 1;
+  const bool has_w = g2.has_value() && g2->defined();
+  const auto pc = p.contiguous(), g1c = g1.contiguous(), ba = beta_a.contiguous(), bb = beta_b.contiguous();
+  const auto uvc = uv.contiguous();
+  TORCH_CHECK(f >= c && e >= 0 && e <= k_pairs, "pair_rows_backward: bad f or e");
+  TORCH_CHECK(pc.sizes() == at::IntArrayRef({k_pairs, bsz, n, c}) && g1c.sizes() == at::IntArrayRef({k_pairs, bsz}) &&
+                  ba.sizes() == at::IntArrayRef({k_pairs, n}) && bb.sizes() == ba.sizes() &&
+                  uvc.sizes() == at::IntArrayRef({k_pairs, bsz, 2 * f, n}),
+              "pair_rows_backward: shapes of p, g1, beta_a, beta_b or uv do not match");
+  at::Tensor g2c, uvwc;
+  if (has_w) {
+    TORCH_CHECK(uvw.has_value() && uvw->defined(), "pair_rows_backward: g2 needs uvw");
+    g2c = g2->contiguous(), uvwc = uvw->contiguous();
+    TORCH_CHECK(g2c.sizes() == at::IntArrayRef({e, bsz}) && uvwc.sizes() == at::IntArrayRef({e, bsz, 2 * f, n}),
+                "pair_rows_backward: shapes of g2 or uvw do not match");
+  }
+  for (const at::Tensor* t : {&pc, &g1c, &ba, &bb, &uvc})
+    TORCH_CHECK(t->scalar_type() == at::kDouble && t->device().is_cpu(), "pair_rows_backward: float64 CPU only");
+  const auto opts = x.options();
+  auto gnu = at::empty({k_pairs, bsz, d}, opts), gg = at::empty({k_pairs, bsz, d, d}, opts);
+  auto gld = at::empty({k_pairs, bsz}, opts);
+  const double *xp = x.data_ptr<double>(), *mp = m.data_ptr<double>(), *lp = il2.data_ptr<double>();
+  const double *gp = gc.data_ptr<double>(), *pp = pc.data_ptr<double>(), *g1p = g1c.data_ptr<double>();
+  const double *bap = ba.data_ptr<double>(), *bbp = bb.data_ptr<double>(), *uvp = uvc.data_ptr<double>();
+  const double *g2p = has_w ? g2c.data_ptr<double>() : nullptr, *uvwp = has_w ? uvwc.data_ptr<double>() : nullptr;
+  const int64_t *pa = ia.data_ptr<int64_t>(), *pb = ib.data_ptr<int64_t>();
+  double *gnup = gnu.data_ptr<double>(), *ggp = gg.data_ptr<double>(), *gldp = gld.data_ptr<double>();
+  at::parallel_for(0, k_pairs * bsz, 1, [&](int64_t u0, int64_t u1) {
+    for (int64_t unit = u0; unit < u1; ++unit) {
+      const int64_t k = unit / bsz, t = unit % bsz, a = pa[k], b = pb[k];
+      const double *G = gp + unit * d * d, *la = lp + a * d, *lb = lp + b * d, *mt = mp + t * d;
+      const double s1 = g1p[unit], *bai = bap + k * n, *bbi = bbp + k * n;
+      const double *left = uvp + unit * 2 * f * n, *right = left + f * n;  // rows c of [P, alpha], [R, gamma]
+      const bool w = has_w && k < e;
+      const double s2 = w ? g2p[unit] : 0.0;
+      const double *lw = w ? uvwp + unit * 2 * f * n : nullptr, *rw = w ? lw + f * n : nullptr;
+      double acc_g[MAX_C * MAX_C] = {}, acc_nu[MAX_C] = {}, acc_ld = 0.0;
+      double nu[MAX_C], ua[MAX_C], ub[MAX_C], ubg[MAX_C], gp_[MAX_C], gr[MAX_C], guag[MAX_C], gua[MAX_C];
+      for (int64_t i = 0; i < n; ++i) {
+        const double *pi = pp + (unit * n + i) * c;  // [G u_a, alpha]
+        const double wa = s1 * bai[i], wb = s1 * bbi[i];
+        for (int j = 0; j <= d; ++j) {
+          gp_[j] = wa * left[j * n + i] + (w ? s2 * lw[j * n + i] : 0.0);
+          gr[j] = wb * right[j * n + i] + (w ? s2 * rw[j * n + i] : 0.0);
+        }
+        const double g_alpha = gp_[d], g_gamma = gr[d];
+        for (int j = 0; j < d; ++j) {
+          nu[j] = xp[i * d + j] - mt[j];
+          ua[j] = nu[j] * la[j], ub[j] = nu[j] * lb[j];
+          guag[j] = gp_[j] + 0.5 * g_alpha * ua[j];
+        }
+        sym_mv(G, ub, ubg, int(d));
+        sym_mv(G, guag, gua, int(d));
+        for (int j = 0; j < d; ++j) {
+          gua[j] += 0.5 * g_alpha * pi[j];
+          const double gub = gr[j] + g_gamma * ubg[j];
+          acc_nu[j] += gua[j] * la[j] - g_alpha * ua[j] + gub * lb[j] - g_gamma * ub[j];
+          for (int l = 0; l < d; ++l) acc_g[j * d + l] += ua[j] * guag[l] + 0.5 * g_gamma * ub[j] * ub[l];
+        }
+        acc_ld -= 0.5 * g_alpha;
+      }
+      for (int j = 0; j < d; ++j) gnup[unit * d + j] = acc_nu[j];
+      std::memcpy(ggp + unit * d * d, acc_g, sizeof(double) * d * d);
+      gldp[unit] = acc_ld;
+    }
+  });
+  return {gnu, gg, gld};
+}
+
+// ---- The mean terms of GP moment matching, and their backward (spmt_rl.moments.gp._mean_parts) -------------
+// Per batch element t and output a, with nut_i = L_a^{-1/2} (X_i - m_t) (L_a^{-1/2} = diag(inv_l_a)) and the
+// lower Cholesky factor C of B_a = I + L_a^{-1/2} S L_a^{-1/2}:
+//     bq_i = beta_ai exp(log s_a^2 - log|C| - |C^{-1} nut_i|^2 / 2),  mu = sum_i bq_i,  t = sum_i bq_i nut_i.
+
+void check_mean_args(const at::Tensor& x, const at::Tensor& m, const at::Tensor& il, const at::Tensor& mat,
+                     const char* name) {
+  for (const at::Tensor* t : {&x, &m, &il, &mat})
+    TORCH_CHECK(t->scalar_type() == at::kDouble && t->device().is_cpu() && t->is_contiguous(), name,
+                ": float64 contiguous CPU tensors only");
+  TORCH_CHECK(x.dim() == 2 && m.dim() == 2 && m.size(1) == x.size(1) && il.dim() == 2 && il.size(1) == x.size(1),
+              name, ": support (N, D), mean (B, D), inv_l (E, D)");
+  const int64_t d = x.size(1);
+  TORCH_CHECK(d >= 1 && d < MAX_C, name, ": D must be in [1, ", MAX_C - 1, "]");
+  TORCH_CHECK(mat.dim() == 4 && mat.size(0) == m.size(0) && mat.size(1) == il.size(0) && mat.size(2) == d &&
+                  mat.size(3) == d,
+              name, ": the matrices must be (B, E, D, D)");
+}
+
+// (mu (B, E), t (B, E, D), bq (B, E, N)) from support (N, D), mean (B, D), inv_l (E, D), log_sv (E,),
+// beta (E, N) and chol (B, E, D, D), lower.
+std::tuple<at::Tensor, at::Tensor, at::Tensor> mean_rows(const at::Tensor& support, const at::Tensor& mean,
+                                                         const at::Tensor& inv_l, const at::Tensor& log_sv,
+                                                         const at::Tensor& beta, const at::Tensor& chol) {
+  const auto x = support.contiguous(), m = mean.contiguous(), il = inv_l.contiguous(), lc = chol.contiguous();
+  const auto lsv = log_sv.contiguous(), bt = beta.contiguous();
+  check_mean_args(x, m, il, lc, "mean_rows");
+  const int64_t bsz = m.size(0), e = il.size(0), n = x.size(0), d = x.size(1);
+  TORCH_CHECK(lsv.scalar_type() == at::kDouble && lsv.sizes() == at::IntArrayRef({e}) &&
+                  bt.scalar_type() == at::kDouble && bt.sizes() == at::IntArrayRef({e, n}),
+              "mean_rows: log_sv must be float64 (E,), beta float64 (E, N)");
+  const auto opts = x.options();
+  auto mu = at::empty({bsz, e}, opts), t = at::empty({bsz, e, d}, opts), bq = at::empty({bsz, e, n}, opts);
+  const double *xp = x.data_ptr<double>(), *mp = m.data_ptr<double>(), *lp = il.data_ptr<double>();
+  const double *sp = lsv.data_ptr<double>(), *btp = bt.data_ptr<double>(), *cp = lc.data_ptr<double>();
+  double *mup = mu.data_ptr<double>(), *tp = t.data_ptr<double>(), *bqp = bq.data_ptr<double>();
+  at::parallel_for(0, bsz * e, 1, [&](int64_t u0, int64_t u1) {
+    for (int64_t unit = u0; unit < u1; ++unit) {
+      const int64_t tb = unit / e, a = unit % e;
+      const double *C = cp + unit * d * d, *la = lp + a * d, *mt = mp + tb * d, *ba = btp + a * n;
+      double log_det = 0.0;
+      for (int j = 0; j < d; ++j) log_det += std::log(C[j * d + j]);
+      const double base = sp[a] - log_det;
+      double nut[MAX_C], w[MAX_C], acc_t[MAX_C] = {}, acc_mu = 0.0;
+      for (int64_t i = 0; i < n; ++i) {
+        double sq = 0.0;
+        for (int j = 0; j < d; ++j) {  // forward substitution: w = C^{-1} nut
+          nut[j] = (xp[i * d + j] - mt[j]) * la[j];
+          double v = nut[j];
+          for (int l = 0; l < j; ++l) v -= C[j * d + l] * w[l];
+          w[j] = v / C[j * d + j];
+          sq += w[j] * w[j];
+        }
+        const double b = ba[i] * std::exp(base - 0.5 * sq);
+        bqp[unit * n + i] = b;
+        acc_mu += b;
+        for (int j = 0; j < d; ++j) acc_t[j] += b * nut[j];
+      }
+      mup[unit] = acc_mu;
+      for (int j = 0; j < d; ++j) tp[unit * d + j] = acc_t[j];
+    }
+  });
+  return {mu, t, bq};
+}
+
+// The N-sums of mean_rows' backward, for the gradients g_t (B, E, D) of t and g_mu (B, E) of mu, with
+// ci = B_a^{-1} (B, E, D, D) and mean_rows' bq: with g_logq_i = bq_i (nut_i . g_t + g_mu),
+// (sum_i (bq_i g_t - g_logq_i ci nut_i) * inv_l_a (B, E, D), sum_i g_logq_i nut_i nut_i^T (B, E, D, D),
+// sum_i g_logq_i (B, E)).
+std::tuple<at::Tensor, at::Tensor, at::Tensor> mean_rows_backward(
+    const at::Tensor& support, const at::Tensor& mean, const at::Tensor& inv_l, const at::Tensor& ci,
+    const at::Tensor& bq, const at::Tensor& g_t, const at::Tensor& g_mu) {
+  const auto x = support.contiguous(), m = mean.contiguous(), il = inv_l.contiguous(), cic = ci.contiguous();
+  const auto bqc = bq.contiguous(), gtc = g_t.contiguous(), gmc = g_mu.contiguous();
+  check_mean_args(x, m, il, cic, "mean_rows_backward");
+  const int64_t bsz = m.size(0), e = il.size(0), n = x.size(0), d = x.size(1);
+  for (const at::Tensor* t : {&bqc, &gtc, &gmc})
+    TORCH_CHECK(t->scalar_type() == at::kDouble && t->device().is_cpu(), "mean_rows_backward: float64 CPU only");
+  TORCH_CHECK(bqc.sizes() == at::IntArrayRef({bsz, e, n}) && gtc.sizes() == at::IntArrayRef({bsz, e, d}) &&
+                  gmc.sizes() == at::IntArrayRef({bsz, e}),
+              "mean_rows_backward: bq (B, E, N), g_t (B, E, D), g_mu (B, E)");
+  const auto opts = x.options();
+  auto gnu = at::empty({bsz, e, d}, opts), gnn = at::empty({bsz, e, d, d}, opts), gsum = at::empty({bsz, e}, opts);
+  const double *xp = x.data_ptr<double>(), *mp = m.data_ptr<double>(), *lp = il.data_ptr<double>();
+  const double *cip = cic.data_ptr<double>(), *bqp = bqc.data_ptr<double>(), *gtp = gtc.data_ptr<double>();
+  const double* gmp = gmc.data_ptr<double>();
+  double *gnup = gnu.data_ptr<double>(), *gnnp = gnn.data_ptr<double>(), *gsp = gsum.data_ptr<double>();
+  at::parallel_for(0, bsz * e, 1, [&](int64_t u0, int64_t u1) {
+    for (int64_t unit = u0; unit < u1; ++unit) {
+      const int64_t tb = unit / e, a = unit % e;
+      const double *Ci = cip + unit * d * d, *la = lp + a * d, *mt = mp + tb * d, *gt = gtp + unit * d;
+      const double gm = gmp[unit];
+      double nut[MAX_C], v[MAX_C], acc_nu[MAX_C] = {}, acc_nn[MAX_C * MAX_C] = {}, acc_s = 0.0;
+      double bq_sum = 0.0;
+      for (int64_t i = 0; i < n; ++i) {
+        double dot = 0.0;
+        for (int j = 0; j < d; ++j) {
+          nut[j] = (xp[i * d + j] - mt[j]) * la[j];
+          dot += nut[j] * gt[j];
+        }
+        const double b = bqp[unit * n + i], gl = (dot + gm) * b;
+        sym_mv(Ci, nut, v, int(d));
+        bq_sum += b;
+        acc_s += gl;
+        for (int j = 0; j < d; ++j) {
+          acc_nu[j] -= gl * v[j];
+          for (int l = 0; l < d; ++l) acc_nn[j * d + l] += gl * nut[j] * nut[l];
+        }
+      }
+      for (int j = 0; j < d; ++j) gnup[unit * d + j] = (acc_nu[j] + bq_sum * gt[j]) * la[j];
+      std::memcpy(gnnp + unit * d * d, acc_nn, sizeof(double) * d * d);
+      gsp[unit] = acc_s;
+    }
+  });
+  return {gnu, gnn, gsum};
+}
+
 }  // namespace
 
 TORCH_LIBRARY(spmt_rl_exp_pair, m) {
   m.def("forward(Tensor p, Tensor r, Tensor beta_a, Tensor beta_b, Tensor? inv_kernel, int e, bool need_grad, "
         "bool symmetric_diagonal, int f) -> (Tensor, Tensor, Tensor, Tensor)",
         &exp_pair_forward);
+  m.def("pair_rows(Tensor support, Tensor mean, Tensor inv_l2, Tensor log_sv, Tensor g, Tensor logdet, "
+        "Tensor pair_a, Tensor pair_b) -> (Tensor, Tensor)",
+        &pair_rows);
+  m.def("pair_rows_backward(Tensor support, Tensor mean, Tensor inv_l2, Tensor g, Tensor p, Tensor g1, Tensor? g2, "
+        "Tensor beta_a, Tensor beta_b, Tensor uv, Tensor? uvw, Tensor pair_a, Tensor pair_b, int e, int f) "
+        "-> (Tensor, Tensor, Tensor)",
+        &pair_rows_backward);
+  m.def("mean_rows(Tensor support, Tensor mean, Tensor inv_l, Tensor log_sv, Tensor beta, Tensor chol) "
+        "-> (Tensor, Tensor, Tensor)",
+        &mean_rows);
+  m.def("mean_rows_backward(Tensor support, Tensor mean, Tensor inv_l, Tensor ci, Tensor bq, Tensor g_t, "
+        "Tensor g_mu) -> (Tensor, Tensor, Tensor)",
+        &mean_rows_backward);
 }

@@ -39,14 +39,20 @@ products, so one backward serves both):
 * **torch** (:func:`_forward_torch`): blocks of pairs through ``bmm`` and ``exp2_``; used for anything else
   (other devices and dtypes) and whenever the C++ one is unavailable.
 
-The C++ forward is compiled on first use (never at import) with ``torch.utils.cpp_extension.load``,
+The same library holds the ``O(N D^2)`` rows of GP moment matching with constant factors (the dynamics
+model during policy search): the mean terms and the rows ``p``, ``r`` above, built from the support points
+and the input mean, and their backward passes, one loop over the support points per unit where the torch
+composition makes some forty operator calls on ``(pairs, batch, N, D)`` tensors (:func:`gp_rows_extension`;
+the torch functions they replace, in :mod:`spmt_rl.moments.gp`, stay as the fallback and the reference).
+
+The C++ library is compiled on first use (never at import) with ``torch.utils.cpp_extension.load``,
 flags :data:`_CFLAGS` (``-O3 -march=native -ffp-contract=fast -fopenmp``), into torch's extension
 directory (``$TORCH_EXTENSIONS_DIR``, by default ``~/.cache/torch_extensions``) under a name that hashes
-the CPU's flags and the torch version, so a cache shared between machines never serves another CPU's
-build; later processes load the cached library. It needs a C++ compiler and ``ninja`` (the ``fast``
-extra: ``pip install spmt-rl[fast]``). If either is missing or the build fails, one warning is logged
-and the torch forward runs; ``SPMT_RL_NO_EXTENSION=1`` in the environment selects the torch forward
-without trying (read at every call). :func:`extension_available` says which is in use.
+the CPU's flags, the torch version and the source, so a cache shared between machines never serves another
+CPU's build, nor another version's; later processes load the cached library. It needs a C++ compiler and
+``ninja`` (the ``fast`` extra: ``pip install spmt-rl[fast]``). If either is missing or the build fails,
+one warning is logged and the torch code runs; ``SPMT_RL_NO_EXTENSION=1`` in the environment selects the
+torch code without trying (read at every call). :func:`extension_available` says which is in use.
 """
 
 from __future__ import annotations
@@ -74,7 +80,7 @@ _CFLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fopenmp"]
 NO_EXTENSION_ENV = "SPMT_RL_NO_EXTENSION"
 _MAX_COLUMNS = 16  # the largest D + 1 the C++ forward is compiled for
 _ext_lock = threading.Lock()
-_ext: dict = {}  # "op": the C++ forward, or None once its build failed
+_ext: dict = {}  # "op": the C++ operators, or None once their build failed
 
 # The N x N matrices of as many output pairs as fit in this many bytes are formed at once.
 _BLOCK_BYTES = 8 * 2**20
@@ -98,7 +104,8 @@ def extension_available() -> bool:
 
 
 def _extension():
-    """The C++ forward ``torch.ops.spmt_rl_exp_pair.forward``, or None (disabled, or unavailable)."""
+    """The C++ operators ``torch.ops.spmt_rl_exp_pair`` (``forward``, ``pair_rows``, ``pair_rows_backward``), or
+    None (disabled, or unavailable)."""
     if os.environ.get(NO_EXTENSION_ENV) == "1":
         return None
     if "op" not in _ext:
@@ -116,7 +123,7 @@ def _build_extension():
         with _ninja_on_path():
             cpp_extension.load(name=_extension_name(), sources=[str(_SOURCE)], extra_cflags=_CFLAGS,
                                extra_ldflags=["-fopenmp"], is_python_module=False)
-        return torch.ops.spmt_rl_exp_pair.forward
+        return torch.ops.spmt_rl_exp_pair
     except Exception as exc:  # noqa: BLE001 - any failure (no compiler, no ninja, build error) means fallback
         last = (str(exc).strip().splitlines() or [""])[-1]
         _log.warning("spmt_rl.moments: C++ kernel unavailable, using the torch forward (%s: %s)",
@@ -126,11 +133,14 @@ def _build_extension():
 
 def _extension_name() -> str:
     """The build's name: ``-march=native`` binaries are specific to the CPU (and torch), so the name
-    carries a hash of both, and a cache directory shared between machines never serves a foreign one."""
+    carries a hash of both, and a cache directory shared between machines never serves a foreign one; and of
+    the source, so that another version of the package never rebuilds over a library a running process has
+    loaded."""
     flags = ""
     with contextlib.suppress(OSError):
         flags = next((ln for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("flags")), "")
-    key = "|".join([torch.__version__, platform.machine(), platform.processor(), flags, " ".join(_CFLAGS)])
+    key = "|".join([torch.__version__, platform.machine(), platform.processor(), flags, " ".join(_CFLAGS),
+                    hashlib.sha1(_SOURCE.read_bytes()).hexdigest()])
     return "spmt_rl_exp_pair_" + hashlib.sha1(key.encode()).hexdigest()[:12]
 
 
@@ -223,10 +233,20 @@ def contract_forward(p: Tensor, r: Tensor, beta_a: Tensor, beta_b: Tensor, inv_k
     if op is None:
         out1, out2, uv, uvw = _forward_torch(p, r, beta_a, beta_b, inv_kernel, e, need_grad, symmetric_diagonal)
     else:
-        out1, out2, uv, uvw = op(p, r, beta_a, beta_b, inv_kernel, e, need_grad, symmetric_diagonal, f)
+        out1, out2, uv, uvw = op.forward(p, r, beta_a, beta_b, inv_kernel, e, need_grad, symmetric_diagonal, f)
         uv = uv if need_grad else None
         uvw = uvw if need_grad and inv_kernel is not None else None
     return out1, out2, uv, uvw, f
+
+
+def gp_rows_extension(d: int, *tensors: Tensor):
+    """The C++ operators when they take ``D = d`` input dims and ``tensors`` (CPU float64, ``D + 1 <= 16``),
+    else None: GP moment matching's rows ``mean_rows``, ``pair_rows`` and their backward passes
+    ``mean_rows_backward``, ``pair_rows_backward`` (what they compute: :func:`spmt_rl.moments.gp._mean_rows`,
+    :func:`~spmt_rl.moments.gp._pair_rows` and their ``_backward`` functions, which compute the same in torch)."""
+    if d + 1 > _MAX_COLUMNS or not all(t.device.type == "cpu" and t.dtype == torch.float64 for t in tensors):
+        return None
+    return _extension()
 
 
 def contract_backward(g1: Tensor, g2: Tensor | None, beta_a: Tensor, beta_b: Tensor, uv: Tensor, uvw: Tensor | None,

@@ -359,16 +359,36 @@ def _mean_terms(nu: Tensor, s: Tensor, beta: Tensor, inv_l: Tensor, log_sv: Tens
 def _mean_parts(nu: Tensor, s: Tensor, beta: Tensor, inv_l: Tensor, log_sv: Tensor):
     """:func:`_mean_terms` with what its backward reuses: ``(mu (B, E), ct (B, E, D) = B_a^{-1} t_a,
     chol (B, E, D, D), nut (B, E, N, D), bq (B, E, N), t (B, E, D))``; ``S^{-1} C = (ct L_a^{-1/2})^T``."""
-    d = s.shape[-1]
-    eye = torch.eye(d, dtype=s.dtype, device=s.device)
-    chol = torch.linalg.cholesky(eye + s[:, None] * (inv_l[:, :, None] * inv_l[:, None, :]))  # (B, E, D, D)
+    chol = _mean_chol(s, inv_l)
+    mu, t, nut, bq = _mean_rows(nu, chol, beta, inv_l, log_sv)
+    return mu, torch.cholesky_solve(t[..., None], chol)[..., 0], chol, nut, bq, t
+
+
+def _mean_chol(s: Tensor, inv_l: Tensor) -> Tensor:
+    """The lower Cholesky factors `(B, E, D, D)` of ``B_a = I + L_a^{-1/2} S L_a^{-1/2}``."""
+    eye = torch.eye(s.shape[-1], dtype=s.dtype, device=s.device)
+    return torch.linalg.cholesky(eye + s[:, None] * (inv_l[:, :, None] * inv_l[:, None, :]))
+
+
+def _mean_rows(nu: Tensor, chol: Tensor, beta: Tensor, inv_l: Tensor, log_sv: Tensor):
+    """``(mu (B, E), t (B, E, D), nut (B, E, N, D), bq (B, E, N))`` of :func:`_mean_parts` from the factors
+    ``chol`` (:func:`_mean_chol`); the C++ ``mean_rows`` (:func:`~spmt_rl.moments._kernel.gp_rows_extension`)
+    computes ``mu``, ``t`` and ``bq`` the same way."""
     nut = nu[:, None] * inv_l[None, :, None, :]  # (B, E, N, D)
     w = torch.linalg.solve_triangular(chol, nut.mT, upper=False)  # (B, E, D, N)
     half_logdet = torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)  # (B, E)
     bq = beta * torch.exp(log_sv[:, None] - half_logdet[..., None] - 0.5 * w.square().sum(-2))  # (B, E, N)
     t = (bq[..., None, :] @ nut)[..., 0, :]  # (B, E, D)
-    ct = torch.cholesky_solve(t[..., None], chol)[..., 0]  # (B, E, D)
-    return bq.sum(-1), ct, chol, nut, bq, t
+    return bq.sum(-1), t, nut, bq
+
+
+def _mean_rows_backward(nut: Tensor, ci: Tensor, bq: Tensor, g_t: Tensor, g_mu: Tensor, inv_l: Tensor):
+    """The ``N``-sums of :func:`_mean_rows`' backward for the gradients ``g_t (B, E, D)`` of ``t`` and ``g_mu
+    (B, E)`` of ``mu``, with ``ci = B_a^{-1}`` and ``g_logq_i = bq_i (nut_i . g_t + g_mu)``: ``(sum_i (bq_i g_t -
+    g_logq_i ci nut_i) L_a^{-1/2} (B, E, D), sum_i g_logq_i nut_i nut_i^T (B, E, D, D), sum_i g_logq_i (B, E))``."""
+    g_logq = ((nut @ g_t[..., None])[..., 0] + g_mu[..., None]) * bq  # (B, E, N)
+    g_nut = bq.sum(-1)[..., None] * g_t - (g_logq[..., None, :] @ (nut @ ci))[..., 0, :]
+    return g_nut * inv_l, (g_logq[..., None] * nut).mT @ nut, g_logq.sum(-1)
 
 
 def _pair_factors(nu: Tensor, s: Tensor, gp: PreparedGP) -> tuple[Tensor, Tensor]:
@@ -388,14 +408,30 @@ def _pair_factors(nu: Tensor, s: Tensor, gp: PreparedGP) -> tuple[Tensor, Tensor
 def _pair_parts(nu: Tensor, s: Tensor, gp: PreparedGP):
     """:func:`_pair_factors` with what its backward reuses: ``(p, r, g (K, B, D, D), u (E, B, N, D),
     ua, ub, uag = ua G, ubg = ub G)`` (the last four `(K, B, N, D)`)."""
-    ia, ib = gp.pair_a, gp.pair_b
+    g, logdet = _pair_matrices(s, gp)
+    p, r, *rest = _pair_rows(nu, g, logdet, gp)
+    return (p, r, g, *rest)
+
+
+def _pair_matrices(s: Tensor, gp: PreparedGP) -> tuple[Tensor, Tensor]:
+    """``G_k = R^{-1} S`` `(K, B, D, D)`, exactly symmetric, and ``log|T_k|`` `(K, B)` (see :func:`_pair_factors`)."""
     d = s.shape[-1]
     eye = torch.eye(d, dtype=s.dtype, device=s.device)
     psp = s * gp.pp[:, None]  # (K, B, D, D)
     chol = torch.linalg.cholesky(eye + psp)
     logdet = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)  # (K, B)
     gt = torch.cholesky_solve(psp, chol)  # T^{-1} P S P
-    g = 0.5 * (gt + gt.mT) / gp.pp[:, None]  # (K, B, D, D)
+    return 0.5 * (gt + gt.mT) / gp.pp[:, None], logdet
+
+
+def _pair_rows(nu: Tensor, g: Tensor, logdet: Tensor, gp: PreparedGP):
+    """The rows ``p = [G u_a, alpha]``, ``r = [u_b, gamma]`` `(K, B, N, D + 1)` of :func:`_pair_factors` from
+    ``G`` and ``log|T|`` (:func:`_pair_matrices`), with ``u_a = L_a^{-1} nu``, ``log k_a = log s_a^2 -
+    1/2 nu^T u_a``, ``alpha = log k_a - 1/2 log|T| + 1/2 u_a^T G u_a``, ``gamma = log k_b + 1/2 u_b^T G u_b``.
+
+    Returns ``(p, r, u (E, B, N, D), ua, ub, uag = ua G, ubg = ub G)`` (the last four `(K, B, N, D)`); the C++
+    ``pair_rows`` (:func:`~spmt_rl.moments._kernel.gp_rows_extension`) computes the first two the same way."""
+    ia, ib = gp.pair_a, gp.pair_b
     u = nu * gp.inv_l2[:, None, None, :]  # (E, B, N, D)
     logk = gp.log_sv[:, None, None] - 0.5 * (nu * u).sum(-1)  # (E, B, N)
     ua, ub = u[ia], u[ib]
@@ -404,7 +440,7 @@ def _pair_parts(nu: Tensor, s: Tensor, gp: PreparedGP):
     gamma = logk[ib] + 0.5 * (ubg * ub).sum(-1)
     p = torch.cat([uag, alpha[..., None]], -1)
     r = torch.cat([ub, gamma[..., None]], -1)
-    return p, r, g, u, ua, ub, uag, ubg
+    return p, r, u, ua, ub, uag, ubg
 
 
 class _GPMoments(torch.autograd.Function):
@@ -425,40 +461,57 @@ class _GPMoments(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, m: Tensor, s: Tensor, gp: PreparedGP):
-        nu = gp.support[None] - m[:, None, :]  # (B, N, D)
-        mu, ct, chol, nut, bq, t = _mean_parts(nu, s, gp.beta, gp.inv_l, gp.log_sv)
-        p, r, g, u, ua, ub, uag, ubg = _pair_parts(nu, s, gp)
+        chol = _mean_chol(s, gp.inv_l)
+        g, logdet = _pair_matrices(s, gp)
+        ops = _kernel.gp_rows_extension(m.shape[-1], m, s, gp.support, gp.beta)
+        if ops is not None:  # the O(N D^2) rows in C++: they recompute nu from m, the backward from p
+            m = m.contiguous()
+            mu, t, bq = ops.mean_rows(gp.support, m, gp.inv_l, gp.log_sv, gp.beta, chol)
+            p, r = ops.pair_rows(gp.support, m, gp.inv_l2, gp.log_sv, g, logdet, gp.pair_a, gp.pair_b)
+            rows_saved = (m, p)
+        else:
+            nu = gp.support[None] - m[:, None, :]  # (B, N, D)
+            mu, t, nut, bq = _mean_rows(nu, chol, gp.beta, gp.inv_l, gp.log_sv)
+            p, r, *pair_saved = _pair_rows(nu, g, logdet, gp)
+            rows_saved = (nut, *pair_saved)
+        ct = torch.cholesky_solve(t[..., None], chol)[..., 0]
         out1, out2, uv, uvw, f = contract_forward(p, r, gp.beta_a, gp.beta_b, gp.inv_kernel, gp.beta.shape[0],
                                                   True, True)  # fmt: skip
-        ctx.f = f
-        ctx.gp = gp
-        ctx.save_for_backward(chol, nut, bq, t, mu, g, u, ua, ub, uag, ubg, uv, uvw)
+        ctx.f, ctx.gp, ctx.ops = f, gp, ops
+        ctx.save_for_backward(chol, bq, t, mu, g, uv, uvw, *rows_saved)
         return mu, _variance(out1, out2, mu, gp), (ct * gp.inv_l).mT
 
     @staticmethod
     @once_differentiable
     def backward(ctx, g_mu: Tensor, g_var: Tensor, g_cs: Tensor):
-        chol, nut, bq, t, mu, g, u, ua, ub, uag, ubg, uv, uvw = ctx.saved_tensors
-        gp = ctx.gp
-        bsz, e, n, d = nut.shape
+        chol, bq, t, mu, g, uv, uvw, *rows_saved = ctx.saved_tensors
+        gp, ops, f = ctx.gp, ctx.ops, ctx.f
+        bsz, e, d = t.shape
         k_pairs = gp.beta_a.shape[0]
-        il, ia, ib = gp.inv_l, gp.pair_a, gp.pair_b
+        il = gp.inv_l
         # V = E[f f^T] - M M^T (+ diag(s^2 - out2))
         g_out1 = g_var.new_zeros(bsz, k_pairs).index_add_(1, gp.pair_of.reshape(-1), g_var.reshape(bsz, e * e))
         g_mu = g_mu - ((g_var + g_var.mT) @ mu[..., None])[..., 0]
         g_out2 = -torch.diagonal(g_var, dim1=-2, dim2=-1).mT if gp.inv_kernel is not None else None
-        gpp, grr = contract_backward(g_out1.mT, g_out2, gp.beta_a, gp.beta_b, uv, uvw, e, ctx.f, d)
-        # pair factors
-        g_uag, g_alpha = gpp[..., :d], gpp[..., d]
-        g_ub, g_gamma = grr[..., :d], grr[..., d]
-        g_uag = g_uag + 0.5 * g_alpha[..., None] * ua
-        g_ua = g_uag @ g + 0.5 * g_alpha[..., None] * uag  # G symmetric
-        g_ub = g_ub + g_gamma[..., None] * ubg
-        g_g = ua.mT @ g_uag + 0.5 * (ub * g_gamma[..., None]).mT @ ub  # (K, B, D, D)
-        g_logdet = -0.5 * g_alpha.sum(-1)  # (K, B)
-        g_u = torch.zeros_like(u).index_add_(0, ia, g_ua).index_add_(0, ib, g_ub)
-        g_logk = u.new_zeros(u.shape[:-1]).index_add_(0, ia, g_alpha).index_add_(0, ib, g_gamma)
-        g_nu = (g_u * gp.inv_l2[:, None, None, :] - g_logk[..., None] * u).sum(0)  # (B, N, D)
+        # S^{-1} C = L_a^{-1/2} B_a^{-1} t_a
+        ci = torch.cholesky_inverse(chol)  # (B, E, D, D)
+        h = il * g_cs.mT  # (B, E, D)
+        g_t = (ci @ h[..., None])[..., 0]
+        if ops is not None:
+            m, p = rows_saved
+            g_nu_pair, g_g, g_logdet = ops.pair_rows_backward(
+                gp.support, m, gp.inv_l2, g, p, g_out1.mT.contiguous(),
+                None if g_out2 is None else g_out2.contiguous(), gp.beta_a, gp.beta_b, uv, uvw, gp.pair_a,
+                gp.pair_b, e, f)  # fmt: skip
+            g_m = -g_nu_pair.sum(0)  # (B, D)
+            g_nut, g_nn, g_logq = ops.mean_rows_backward(gp.support, m, il, ci, bq, g_t.contiguous(),
+                                                         g_mu.contiguous())  # fmt: skip
+        else:
+            nut, *pair_saved = rows_saved
+            g_m, g_g, g_logdet = _pair_rows_backward(g_out1, g_out2, uv, uvw, g, *pair_saved, gp, e, f, d)
+            g_nut, g_nn, g_logq = _mean_rows_backward(nut, ci, bq, g_t, g_mu, il)
+        g_m = g_m - g_nut.sum(1)  # nu = X - m
+        # pair matrices
         pd2 = gp.pd.square()[:, None, None, :]  # (K, 1, 1, D): P^2 on the right
         eye = torch.eye(d, dtype=g.dtype, device=g.device)
         a_k = eye - g * pd2
@@ -466,20 +519,28 @@ class _GPMoments(torch.autograd.Function):
         g_s = g_s + g_logdet[..., None, None] * (torch.diag_embed(pd2[..., 0, :].expand_as(g[..., 0, :]))
                                                   - pd2.mT * g * pd2)  # fmt: skip
         g_s = g_s.sum(0)  # (B, D, D)
-        # mean terms
-        ci = torch.cholesky_inverse(chol)  # (B, E, D, D)
-        g_cs = g_cs.mT  # (B, E, D)
-        h = il * g_cs
-        g_t = (ci @ h[..., None])[..., 0]
-        g_ci = h[..., :, None] * t[..., None, :]
-        g_bq = (nut @ g_t[..., None])[..., 0] + g_mu[..., None]  # (B, E, N)
-        g_logq = g_bq * bq
-        v = nut @ ci  # rows C_a nut_ai
-        g_nut = bq[..., None] * g_t[..., None, :] - g_logq[..., None] * v
-        g_ci = g_ci - 0.5 * (g_logq[..., None] * nut).mT @ nut
+        # mean terms' matrices
+        g_ci = h[..., :, None] * t[..., None, :] - 0.5 * g_nn
         g_ci = 0.5 * (g_ci + g_ci.mT)
-        g_ba = -ci @ g_ci @ ci - 0.5 * g_logq.sum(-1)[..., None, None] * ci
+        g_ba = -ci @ g_ci @ ci - 0.5 * g_logq[..., None, None] * ci
         g_s = g_s + (g_ba * (il[:, :, None] * il[:, None, :])).sum(1)
-        g_nu = g_nu + (g_nut * il[None, :, None, :]).sum(1)
         g_s = 0.5 * (g_s + g_s.mT)
-        return -g_nu.sum(1), g_s, None
+        return g_m, g_s, None
+
+
+def _pair_rows_backward(g_out1, g_out2, uv, uvw, g, u, ua, ub, uag, ubg, gp, e, f, d):
+    """The torch backward of :func:`_pair_rows` composed with the contraction's, from the gradients ``g_out1
+    (B, K)``, ``g_out2 (E, B)`` (or None): ``(d/dm (B, D), d/dG (K, B, D, D), d/dlog|T| (K, B))``."""
+    ia, ib = gp.pair_a, gp.pair_b
+    gpp, grr = contract_backward(g_out1.mT, g_out2, gp.beta_a, gp.beta_b, uv, uvw, e, f, d)
+    g_uag, g_alpha = gpp[..., :d], gpp[..., d]
+    g_ub, g_gamma = grr[..., :d], grr[..., d]
+    g_uag = g_uag + 0.5 * g_alpha[..., None] * ua
+    g_ua = g_uag @ g + 0.5 * g_alpha[..., None] * uag  # G symmetric
+    g_ub = g_ub + g_gamma[..., None] * ubg
+    g_g = ua.mT @ g_uag + 0.5 * (ub * g_gamma[..., None]).mT @ ub  # (K, B, D, D)
+    g_logdet = -0.5 * g_alpha.sum(-1)  # (K, B)
+    g_u = torch.zeros_like(u).index_add_(0, ia, g_ua).index_add_(0, ib, g_ub)
+    g_logk = u.new_zeros(u.shape[:-1]).index_add_(0, ia, g_alpha).index_add_(0, ib, g_gamma)
+    g_nu = (g_u * gp.inv_l2[:, None, None, :] - g_logk[..., None] * u).sum(0)  # (B, N, D)
+    return -g_nu.sum(1), g_g, g_logdet
