@@ -63,6 +63,11 @@ class AgentConfig:
         horizon: prediction and rollout length in steps; None: the env's time limit.
         seed: seeds every random choice of the agent (not global RNGs).
         policy_iters: L-BFGS iterations per policy search.
+        policy_stall_rtol: end a policy search early once its best objective has improved by less than
+            this relative amount over the last ``policy_stall_iters`` iterations (None: always run
+            ``policy_iters``). Past the first trials a warm-started search mostly polishes the previous
+            policy, and this stops it once it does so by less than the model changes from trial to trial.
+        policy_stall_iters: the window of that test, in L-BFGS iterations.
         policy_restarts: further searches per trial, each from the best parameters so far plus
             ``restart_noise * N(0, 1)`` on every parameter; the best objective wins (PILCO's local optima).
         restart_noise: standard deviation of those perturbations (in the parameters' own units).
@@ -90,6 +95,8 @@ class AgentConfig:
     horizon: int | None = None
     seed: int = 0
     policy_iters: int = 50
+    policy_stall_rtol: float | None = None
+    policy_stall_iters: int = 10
     policy_restarts: int = 0
     restart_noise: float = 0.1
     restart_trials: int | None = None
@@ -148,11 +155,15 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
         raise ValueError(f"unknown squash {cfg.squash!r}; choose one of {SQUASHES}")
     if cfg.target_selection not in TARGET_STRATEGIES:
         raise ValueError(f"target_selection must be one of {TARGET_STRATEGIES}, got {cfg.target_selection!r}")
-    for name in ("num_basis", "policy_iters", "gp_iters", "sparse_threshold", "num_inducing", "random_rollouts",
-                 "search_workers"):
+    for name in ("num_basis", "policy_iters", "policy_stall_iters", "gp_iters", "sparse_threshold", "num_inducing",
+                 "random_rollouts", "search_workers"):
         _positive_int(name, getattr(cfg, name))
     if cfg.threads is not None:
         _positive_int("threads", cfg.threads)
+    rtol = cfg.policy_stall_rtol
+    if rtol is not None and (isinstance(rtol, bool) or not isinstance(rtol, int | float) or not np.isfinite(rtol)
+                             or rtol < 0):
+        raise ValueError(f"policy_stall_rtol must be None or a finite number >= 0, got {rtol!r}")
     if cfg.restart_trials is not None and (isinstance(cfg.restart_trials, bool) or cfg.restart_trials < 0):
         raise ValueError(f"restart_trials must be None or a non-negative integer, got {cfg.restart_trials!r}")
     if isinstance(cfg.seed, bool) or not isinstance(cfg.seed, int | np.integer) or cfg.seed < 0:
@@ -384,6 +395,7 @@ class SPMTPILCO:
             params, loss_fn, max_iter=max_iter, tolerance_grad=1e-6,
             tolerance_change=1e-9, catch=(torch.linalg.LinAlgError,),
             catch_reason="linear algebra failed in the prediction", name="policy search", on_eval=on_eval,
+            stall_rtol=self.config.policy_stall_rtol, stall_iters=self.config.policy_stall_iters,
         )  # fmt: skip
         out = {"objective": res.loss, "iterations": res.iterations, "evaluations": res.evaluations,
                "trace": [best_at[i] for i in sorted(best_at)]}

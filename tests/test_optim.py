@@ -60,3 +60,38 @@ def test_uncaught_exceptions_propagate():
         minimize_lbfgs([x], loss_fn, max_iter=3, tolerance_grad=1e-9, tolerance_change=1e-12)
     with pytest.raises(ValueError, match="at least one parameter"):
         minimize_lbfgs([], loss_fn, max_iter=3, tolerance_grad=1e-9, tolerance_change=1e-12)
+
+
+def _ill_conditioned(x):
+    """A quadratic with condition number 1e4: L-BFGS improves it by ever smaller steps."""
+    c = torch.logspace(0, 4, x.shape[0], dtype=DT)
+    return 1 + (c * x.square()).sum()
+
+
+def test_a_stalled_search_ends_at_the_iteration_the_rule_names():
+    """With ``stall_rtol`` the search is the plain one up to the first iteration ``k`` whose best loss is less
+    than a relative ``stall_rtol`` below that of iteration ``k - stall_iters``, and ends there with that
+    iteration's best point."""
+    start = torch.linspace(-1, 1, 20, dtype=DT)
+
+    def run(**kw):
+        x = start.clone().requires_grad_()
+        best_at = {}
+        res = minimize_lbfgs([x], lambda: _ill_conditioned(x), max_iter=80, tolerance_grad=1e-12,
+                             tolerance_change=1e-15, on_eval=lambda it, b: best_at.__setitem__(it, b), **kw)  # fmt: skip
+        return res, x.detach(), [best_at[i] for i in sorted(best_at)]
+
+    plain, _, trace = run()
+    assert not plain.stalled and plain.iterations == 80
+    rtol, window = 0.1, 5
+    k = next(k for k in range(window, len(trace)) if trace[k - window] - trace[k] < rtol * abs(trace[k]))
+    assert 10 < k < 70  # the rule fires in the middle of the search
+    res, x, seen = run(stall_rtol=rtol, stall_iters=window)
+    assert res.stalled and res.stopped is None and res.iterations == k
+    assert seen == trace[: k + 1] and res.loss == trace[k] == _ill_conditioned(x).item()
+    assert res.evaluations < plain.evaluations
+    # rtol 0 never fires on a strictly improving search; bad settings are refused
+    assert not run(stall_rtol=0.0)[0].stalled
+    for bad in (dict(stall_rtol=-1.0), dict(stall_rtol=float("nan")), dict(stall_iters=0)):
+        with pytest.raises(ValueError, match="stall"):
+            run(**bad)

@@ -19,9 +19,10 @@ def test_cartpole_presets_are_the_papers_experiments_with_one_search_setting():
     for p in (e1, e2, e3):
         assert p.env_id == "SPMTCartPole-v0" and p.agent.policy == "rbf" and p.agent.horizon is None
         assert sorted(p.agent.training_targets) == [[-1.0], [-0.5], [0.0], [0.5], [1.0]]
-        # only Xi differs, and the restarts (a single target keeps them in every trial)
-        assert replace(p.agent, target_cov=None, restart_trials=None) == replace(e1.agent, target_cov=None,
-                                                                                 restart_trials=None)
+        # only Xi differs, and the restarts and the stall test (a single target keeps restarts in every trial
+        # and runs every search to its cap)
+        loose = dict(target_cov=None, restart_trials=None, policy_stall_rtol=None)
+        assert replace(p.agent, **loose) == replace(e1.agent, **loose)
         assert p.env_kwargs == {}
     np.testing.assert_array_equal(e1.agent.target_cov, np.diag([0.1**2, 0.0, 0.0, 0.0]))
     np.testing.assert_array_equal(e2.agent.target_cov, np.zeros((4, 4)))
@@ -31,8 +32,9 @@ def test_cartpole_presets_are_the_papers_experiments_with_one_search_setting():
     # the search setting: 150 L-BFGS iterations and one restart (five targets: in the first four policy
     # trials only), each search shared by two one-thread processes; everything else the agent's defaults
     assert e1.agent == AgentConfig(e1.agent.training_targets, e1.agent.target_cov, policy_iters=150,
-                                   policy_restarts=1, restart_trials=4, search_workers=2, threads=1)  # fmt: skip
-    assert e3.agent.policy_restarts == 1 and e3.agent.restart_trials is None
+                                   policy_restarts=1, restart_trials=4, policy_stall_rtol=1e-4, search_workers=2,
+                                   threads=1)  # fmt: skip
+    assert e3.agent.policy_restarts == 1 and e3.agent.restart_trials is None and e3.agent.policy_stall_rtol is None
     # the horizon is the env's time limit, 40 steps = 4 s, as in the paper
     assert SPMTPILCO.from_config(make_env(e1.env_id), e1.agent, progress=False).config.horizon == 40
 
