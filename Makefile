@@ -41,7 +41,8 @@ train: install
 	@echo "evaluation: $(RUN)/evaluation.json;  view with: make tensorboard"
 
 # The paper's three cart-pole experiments, SEEDS seeds each, with the presets' search settings
-# (150 iterations, one restart per search; the run names say restart1). Each run trains (resuming from its checkpoint),
+# (150 iterations, one restart per search, with five targets in the first four policy trials only; the run
+# names say restart1). Each run trains (resuming from its checkpoint),
 # then evaluates by the paper's protocol; an interrupted campaign continues where it stopped. The runs go one
 # after another: each five-target run uses two cores itself (its presets split every policy search over two
 # one-thread processes).

@@ -78,7 +78,8 @@ def test_a_stalled_search_ends_at_the_iteration_the_rule_names():
         x = start.clone().requires_grad_()
         best_at = {}
         res = minimize_lbfgs([x], lambda: _ill_conditioned(x), max_iter=80, tolerance_grad=1e-12,
-                             tolerance_change=1e-15, on_eval=lambda it, b: best_at.__setitem__(it, b), **kw)  # fmt: skip
+                             tolerance_change=1e-15, on_eval=lambda it, b: best_at.__setitem__(it, b),
+                             **kw)  # fmt: skip
         return res, x.detach(), [best_at[i] for i in sorted(best_at)]
 
     plain, _, trace = run()
