@@ -528,7 +528,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> exp_pair_forward(
 }
 
 // ---- The rows p, r of GP moment matching's output pairs, and their backward -------------------------------
-// (spmt_rl.moments.gp._pair_parts in torch operations). For pair k = (a, b), batch element t and support point
+// (spmt_rl.moments.gp._pair_rows in torch operations). For pair k = (a, b), batch element t and support point
 // i, with nu_i = X_i - m_t, u_a = L_a^{-1} nu_i (L_a^{-1} = diag(inv_l2_a)), log k_a = log s_a^2 - nu_i . u_a / 2
 // and the symmetric G = g[k, t]:
 //     p_i = [G u_a, log k_a - logdet[k, t] / 2 + u_a . G u_a / 2],   r_i = [u_b, log k_b + u_b . G u_b / 2].

@@ -402,15 +402,7 @@ def _pair_factors(nu: Tensor, s: Tensor, gp: PreparedGP) -> tuple[Tensor, Tensor
     Returns:
         ``p = [P, alpha]``, ``r = [R, gamma]``: `(K, B, N, D + 1)`.
     """
-    return _pair_parts(nu, s, gp)[:2]
-
-
-def _pair_parts(nu: Tensor, s: Tensor, gp: PreparedGP):
-    """:func:`_pair_factors` with what its backward reuses: ``(p, r, g (K, B, D, D), u (E, B, N, D),
-    ua, ub, uag = ua G, ubg = ub G)`` (the last four `(K, B, N, D)`)."""
-    g, logdet = _pair_matrices(s, gp)
-    p, r, *rest = _pair_rows(nu, g, logdet, gp)
-    return (p, r, g, *rest)
+    return _pair_rows(nu, *_pair_matrices(s, gp), gp)[:2]
 
 
 def _pair_matrices(s: Tensor, gp: PreparedGP) -> tuple[Tensor, Tensor]:
