@@ -385,10 +385,7 @@ class SPMTPILCO:
         max_iter = max_iter or self.config.policy_iters
         self._emit("search_start", {"max_iter": max_iter, "label": label})
 
-        best_at: dict[int, float] = {}  # the best objective after each L-BFGS iteration
-
         def on_eval(iteration: int, best: float) -> None:
-            best_at[iteration] = best
             self._emit("search_step", {"iteration": iteration, "max_iter": max_iter, "objective": best})
 
         res = minimize_lbfgs(
@@ -398,7 +395,7 @@ class SPMTPILCO:
             stall_rtol=self.config.policy_stall_rtol, stall_iters=self.config.policy_stall_iters,
         )  # fmt: skip
         out = {"objective": res.loss, "iterations": res.iterations, "evaluations": res.evaluations,
-               "trace": [best_at[i] for i in sorted(best_at)]}
+               "trace": list(res.trace)}
         self._emit("search_end", out)
         return out
 

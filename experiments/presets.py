@@ -59,11 +59,11 @@ def _xi(*diag: float) -> list[list[float]]:
 _FIVE = [[-1.0], [-0.5], [0.0], [0.5], [1.0]]
 # 150 L-BFGS iterations per policy search, as PILCO's cart-pole; one restart per search (see docs/history.md)
 _CARTPOLE_SEARCH = dict(policy_iters=150, policy_restarts=1)
-# with five targets, restarts only in the first four policy trials: in the tracked five-target runs no
-# later restart ever won (the skipped perturbations are still drawn, so a run whose later restarts would
-# have lost is unchanged bit for bit); single-target controllers keep them, theirs won as late as trial 8
-# and a search ends once it improved its objective by less than 1e-4 (relative) over 10 iterations: past the
-# first trials the warm-started search gains 0.05-0.2 % in all its 150 iterations (docs/history.md)
+# With five targets: restarts only in the first four policy trials (in the tracked five-target runs no
+# later restart ever won; the skipped perturbations are still drawn, so a run whose later restarts would
+# have lost is unchanged bit for bit; single-target controllers keep them, theirs won as late as trial 8),
+# and a search ends once it improved its objective by less than 1e-4 (relative) over 10 iterations (past
+# the first trials the warm-started search gains 0.05-0.2 % in all its 150 iterations). See docs/history.md.
 _FIVE_TARGET_SEARCH = dict(_CARTPOLE_SEARCH, restart_trials=4, policy_stall_rtol=1e-4)
 # each policy search shared by two processes of one thread (two cores), the training targets split
 # between them; a single-target controller (Exp. 3) has nothing to split and runs in one process

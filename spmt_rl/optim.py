@@ -28,6 +28,7 @@ class LBFGSResult:
         evaluations: loss-and-gradient evaluations, line-search trial points included.
         stopped: why the search ended early, or None when L-BFGS ended by itself.
         stalled: the search ended because its best loss had stopped improving (``stall_rtol``).
+        trace: the best loss after each iteration, from iteration 0 (the starting point) on.
     """
 
     loss: float
@@ -35,6 +36,7 @@ class LBFGSResult:
     evaluations: int
     stopped: str | None
     stalled: bool = False
+    trace: tuple[float, ...] = ()
 
 
 class _Stop(Exception):
@@ -135,4 +137,5 @@ def minimize_lbfgs(
         for p, v in zip(params, best_state, strict=True):
             p.copy_(v)
     iters = iterations() - 1 if stalled else iterations()  # a stall ends before the next iteration's first point
-    return LBFGSResult(loss=best_loss, iterations=iters, evaluations=evaluations, stopped=stopped, stalled=stalled)
+    return LBFGSResult(loss=best_loss, iterations=iters, evaluations=evaluations, stopped=stopped, stalled=stalled,
+                       trace=tuple(best_at[i] for i in sorted(best_at)))

@@ -26,6 +26,7 @@
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
+#include <initializer_list>
 #include <memory>
 #include <tuple>
 
@@ -540,11 +541,15 @@ struct RowArgs {
   int64_t bsz, n, d;
 };
 
+// Every tensor float64 on the CPU (the rows' callers pass contiguous copies).
+void check_f64(std::initializer_list<const at::Tensor*> tensors, const char* name) {
+  for (const at::Tensor* t : tensors)
+    TORCH_CHECK(t->scalar_type() == at::kDouble && t->device().is_cpu(), name, ": float64 CPU tensors only");
+}
+
 void check_rows_args(const at::Tensor& x, const at::Tensor& m, const at::Tensor& il2, const at::Tensor& g,
                      const at::Tensor& ia, const at::Tensor& ib, const char* name) {
-  for (const at::Tensor* t : {&x, &m, &il2, &g})
-    TORCH_CHECK(t->scalar_type() == at::kDouble && t->device().is_cpu() && t->is_contiguous(), name,
-                ": float64 contiguous CPU tensors only");
+  check_f64({&x, &m, &il2, &g}, name);
   TORCH_CHECK(ia.scalar_type() == at::kLong && ib.scalar_type() == at::kLong && ia.is_contiguous() &&
                   ib.is_contiguous() && ia.dim() == 1 && ib.sizes() == ia.sizes(),
               name, ": pair_a, pair_b must be contiguous int64 (K,)");
@@ -577,9 +582,9 @@ std::tuple<at::Tensor, at::Tensor> pair_rows(const at::Tensor& support, const at
   const auto lsv = log_sv.contiguous(), ld = logdet.contiguous(), ia = pair_a.contiguous(), ib = pair_b.contiguous();
   check_rows_args(x, m, il2, gc, ia, ib, "pair_rows");
   const int64_t k_pairs = ia.size(0), bsz = m.size(0), n = x.size(0), d = x.size(1), c = d + 1;
-  TORCH_CHECK(lsv.scalar_type() == at::kDouble && lsv.dim() == 1 && lsv.size(0) == il2.size(0) &&
-                  ld.scalar_type() == at::kDouble && ld.sizes() == at::IntArrayRef({k_pairs, bsz}),
-              "pair_rows: log_sv must be float64 (E,), logdet float64 (K, B)");
+  check_f64({&lsv, &ld}, "pair_rows");
+  TORCH_CHECK(lsv.dim() == 1 && lsv.size(0) == il2.size(0) && ld.sizes() == at::IntArrayRef({k_pairs, bsz}),
+              "pair_rows: log_sv must be (E,), logdet (K, B)");
   auto p = at::empty({k_pairs, bsz, n, c}, x.options()), r = at::empty({k_pairs, bsz, n, c}, x.options());
   const double *xp = x.data_ptr<double>(), *mp = m.data_ptr<double>(), *lp = il2.data_ptr<double>();
   const double *sp = lsv.data_ptr<double>(), *gp = gc.data_ptr<double>(), *ldp = ld.data_ptr<double>();
@@ -639,8 +644,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> pair_rows_backward(
     TORCH_CHECK(g2c.sizes() == at::IntArrayRef({e, bsz}) && uvwc.sizes() == at::IntArrayRef({e, bsz, 2 * f, n}),
                 "pair_rows_backward: shapes of g2 or uvw do not match");
   }
-  for (const at::Tensor* t : {&pc, &g1c, &ba, &bb, &uvc})
-    TORCH_CHECK(t->scalar_type() == at::kDouble && t->device().is_cpu(), "pair_rows_backward: float64 CPU only");
+  check_f64({&pc, &g1c, &ba, &bb, &uvc}, "pair_rows_backward");
+  if (has_w) check_f64({&g2c, &uvwc}, "pair_rows_backward");
   const auto opts = x.options();
   auto gnu = at::empty({k_pairs, bsz, d}, opts), gg = at::empty({k_pairs, bsz, d, d}, opts);
   auto gld = at::empty({k_pairs, bsz}, opts);
@@ -699,9 +704,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> pair_rows_backward(
 
 void check_mean_args(const at::Tensor& x, const at::Tensor& m, const at::Tensor& il, const at::Tensor& mat,
                      const char* name) {
-  for (const at::Tensor* t : {&x, &m, &il, &mat})
-    TORCH_CHECK(t->scalar_type() == at::kDouble && t->device().is_cpu() && t->is_contiguous(), name,
-                ": float64 contiguous CPU tensors only");
+  check_f64({&x, &m, &il, &mat}, name);
   TORCH_CHECK(x.dim() == 2 && m.dim() == 2 && m.size(1) == x.size(1) && il.dim() == 2 && il.size(1) == x.size(1),
               name, ": support (N, D), mean (B, D), inv_l (E, D)");
   const int64_t d = x.size(1);
@@ -720,9 +723,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> mean_rows(const at::Tensor& suppo
   const auto lsv = log_sv.contiguous(), bt = beta.contiguous();
   check_mean_args(x, m, il, lc, "mean_rows");
   const int64_t bsz = m.size(0), e = il.size(0), n = x.size(0), d = x.size(1);
-  TORCH_CHECK(lsv.scalar_type() == at::kDouble && lsv.sizes() == at::IntArrayRef({e}) &&
-                  bt.scalar_type() == at::kDouble && bt.sizes() == at::IntArrayRef({e, n}),
-              "mean_rows: log_sv must be float64 (E,), beta float64 (E, N)");
+  check_f64({&lsv, &bt}, "mean_rows");
+  TORCH_CHECK(lsv.sizes() == at::IntArrayRef({e}) && bt.sizes() == at::IntArrayRef({e, n}),
+              "mean_rows: log_sv must be (E,), beta (E, N)");
   const auto opts = x.options();
   auto mu = at::empty({bsz, e}, opts), t = at::empty({bsz, e, d}, opts), bq = at::empty({bsz, e, n}, opts);
   const double *xp = x.data_ptr<double>(), *mp = m.data_ptr<double>(), *lp = il.data_ptr<double>();
@@ -768,8 +771,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> mean_rows_backward(
   const auto bqc = bq.contiguous(), gtc = g_t.contiguous(), gmc = g_mu.contiguous();
   check_mean_args(x, m, il, cic, "mean_rows_backward");
   const int64_t bsz = m.size(0), e = il.size(0), n = x.size(0), d = x.size(1);
-  for (const at::Tensor* t : {&bqc, &gtc, &gmc})
-    TORCH_CHECK(t->scalar_type() == at::kDouble && t->device().is_cpu(), "mean_rows_backward: float64 CPU only");
+  check_f64({&bqc, &gtc, &gmc}, "mean_rows_backward");
   TORCH_CHECK(bqc.sizes() == at::IntArrayRef({bsz, e, n}) && gtc.sizes() == at::IntArrayRef({bsz, e, d}) &&
                   gmc.sizes() == at::IntArrayRef({bsz, e}),
               "mean_rows_backward: bq (B, E, N), g_t (B, E, D), g_mu (B, E)");

@@ -104,8 +104,8 @@ def extension_available() -> bool:
 
 
 def _extension():
-    """The C++ operators ``torch.ops.spmt_rl_exp_pair`` (``forward``, ``pair_rows``, ``pair_rows_backward``), or
-    None (disabled, or unavailable)."""
+    """The C++ operators ``torch.ops.spmt_rl_exp_pair`` (``forward``, and the GP rows of
+    :func:`gp_rows_extension`), or None (disabled, or unavailable)."""
     if os.environ.get(NO_EXTENSION_ENV) == "1":
         return None
     if "op" not in _ext:
