@@ -231,6 +231,8 @@ def prepare_gp(support: Tensor, beta: Tensor, lengthscales: Tensor, signal_var: 
     inv_l = 1.0 / lengthscales
     inv_l2 = inv_l.square()
     pd = torch.sqrt(inv_l2[ia] + inv_l2[ib])
+    if inv_kernel is not None:  # row-major once here, not a copy at every call of the kernel
+        inv_kernel = inv_kernel.contiguous()
     return PreparedGP(support, beta, lengthscales, signal_var, inv_kernel, inv_l, inv_l2, torch.log(signal_var),
                       pairs, ia, ib, beta[ia], beta[ib], pair_of, pd, pd[:, :, None] * pd[:, None, :])
 
