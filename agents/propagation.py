@@ -22,10 +22,21 @@ sparse solved cross (a column selection times the expected Jacobian) rather than
 The ``[x, sin/cos]`` Gaussian that the step builds for the policy also gives the cost of ``x_t``,
 so the angles' moments are computed once per step. ``tests/test_propagation.py`` checks this step
 against the plain composition of the public transforms and against Monte Carlo.
+
+Compiled (``compile=True``): the step runs through ``torch.compile`` (forward and backward), which fuses its
+few hundred small operations into a handful of generated loops around the C++ GP kernels; on the 2-core
+machine of ``docs/results/benchmarks.md`` one ``J + dJ`` then takes 0.55-0.75x the eager time. The first
+evaluation in a process compiles (about 30-60 s per distinct set of shapes, and a C++ compiler is needed);
+the support size ``N`` is marked dynamic, so one compilation serves every dynamics model of a run and the
+generated code does not depend on which ``N`` came first (a resumed run computes as the original). The
+compiled step agrees with the eager one to rounding (fusion reorders sums), not bitwise. Where compiling
+fails, one warning is logged and the eager step runs.
 """
 
 from __future__ import annotations
 
+import functools
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,6 +52,7 @@ from .policies import Policy
 __all__ = ["Propagator", "Trajectory"]
 
 _DT = torch.float64
+_log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -81,10 +93,12 @@ class Propagator:
             :meth:`GoalEnvSpec.check_target_cov <spmt_rl.spec.GoalEnvSpec.check_target_cov>` returns it
             (zeros allowed). It is not checked again here.
         horizon: ``H`` steps.
+        compile: run the steps of :meth:`__call__` through ``torch.compile`` (see the module docstring).
     """
 
     def __init__(
-        self, spec: GoalEnvSpec, policy: Policy, factors: GPFactors, target_cov: Tensor, horizon: int
+        self, spec: GoalEnvSpec, policy: Policy, factors: GPFactors, target_cov: Tensor, horizon: int,
+        compile: bool = False,
     ):
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
@@ -101,6 +115,13 @@ class Propagator:
                 "(state with angles as sin/cos, then the controls)"
             )
         self.gp = prepare_gp(*(t.detach() if t is not None else None for t in factors), validate=True)
+        self.compile = bool(compile)
+        if self.compile:  # one compiled graph for every support size N (see the module docstring)
+            g = self.gp
+            for t, dims in ((g.support, (0,)), (g.beta, (1,)), (g.beta_a, (1,)), (g.beta_b, (1,)),
+                            (g.inv_kernel, (1, 2))):
+                for d in dims:
+                    torch._dynamo.mark_dynamic(t, d)
 
         def ix(idx):
             return torch.tensor(idx, dtype=torch.long, device=dev)
@@ -184,6 +205,13 @@ class Propagator:
         S_next = S + Vd + C + C.mT
         return (m + Md, 0.5 * (S_next + S_next.mT)) + out
 
+    def _compiled_step(self):
+        """:meth:`step` through ``torch.compile`` (:func:`_compiled_step`), or the eager step where that failed."""
+        fn = _compiled_step()
+        if fn is None:
+            return self.step
+        return functools.partial(fn, self)
+
     def cost_centre(self, target_states: Tensor) -> Tensor:
         """The cost's centre: augmented target states `(B, D + 2A)` from state-space targets `(B, D)`."""
         return torch.tensor(self.spec.augment(target_states.detach().cpu().numpy()), dtype=_DT, device=self.device)
@@ -202,12 +230,13 @@ class Propagator:
         S = _as_f64(start_cov, self.device).expand(B, D, D)
         centre = self.cost_centre(xi)
         pol = self.policy.moments_fn()
+        step = self._compiled_step() if self.compile else self.step
         means, covs, ecs, vcs = [m], [S], [], []
         for t in range(self.horizon):
             if t == 0:
-                m, S = self.step(m, S, xi, pol)
+                m, S = step(m, S, xi, pol)
             else:  # the step also gives the cost of its start state x_t
-                m, S, ec, vc = self.step(m, S, xi, pol, centre)
+                m, S, ec, vc = step(m, S, xi, pol, centre)
                 ecs.append(ec)
                 vcs.append(vc)
             means.append(m)
@@ -218,3 +247,45 @@ class Propagator:
         return Trajectory(
             torch.stack(means, 1), torch.stack(covs, 1), torch.stack(ecs, 1), torch.stack(vcs, 1)
         )
+
+# Inductor's vectorised CPU code for this step's small float64 kernels wrote past its buffers (heap corruption
+# with AVX2, torch 2.13, targets batches of 2-5); the step's fused loops run over a few dozen elements, so
+# scalar code costs nothing measurable (docs/results/benchmarks.md).
+_INDUCTOR_OPTIONS = {"cpp.vec_isa_ok": False}
+
+
+@functools.cache
+def _compiled_step():
+    """``Propagator.step`` compiled, one per process and shared by every propagator (the graphs depend on the
+    shapes and the layout only; dynamo's guards tell them apart), or None where ``torch.compile`` is
+    unusable here (a warning is logged once)."""
+    try:
+        from spmt_rl.moments import _kernel
+
+        _kernel.extension_available()  # the C++ operators and their shape functions, before tracing
+        return _GuardedCompile(torch.compile(Propagator.step, options=_INDUCTOR_OPTIONS))
+    except Exception as exc:  # noqa: BLE001 - any failure means the eager step
+        _log.warning("spmt_rl: torch.compile unavailable, the propagation runs eagerly (%s: %s)",
+                     type(exc).__name__, exc)
+        return None
+
+
+class _GuardedCompile:
+    """The compiled step, and the eager one once compiling has failed (a warning, once)."""
+
+    def __init__(self, fn):
+        self.fn, self.failed = fn, False
+
+    def __call__(self, prop, *args):
+        if self.failed:
+            return Propagator.step(prop, *args)
+        try:  # more variants (target counts, policies) than dynamo's default limit of 8 per function
+            with torch._dynamo.config.patch(recompile_limit=64):
+                return self.fn(prop, *args)
+        except Exception as exc:  # noqa: BLE001 - if the eager step fails too, that is the error to report
+            out = Propagator.step(prop, *args)
+            self.failed = True
+            first = (str(exc).strip().splitlines() or [""])[0]
+            _log.warning("spmt_rl: compiling the propagation step failed, it runs eagerly (%s: %s)",
+                         type(exc).__name__, first)
+            return out

@@ -84,6 +84,11 @@ class AgentConfig:
             part of the configuration.
         threads: torch threads per process, set when :meth:`SPMTPILCO.learn` starts (None: leave torch's
             setting). Saved with the configuration, so a resumed run computes as the original did.
+        compile: run the policy search's propagation steps through ``torch.compile``
+            (:class:`~spmt_rl.agents.propagation.Propagator`): about 0.5-0.75x the time per evaluation
+            after a one-off compilation of 30-60 s per process; needs a C++ compiler (without one, a
+            warning and the eager step). It changes the objective at rounding level, so it is part of
+            the configuration. Predictions outside the search stay eager.
         extra: free-form notes carried with the run (not used by the agent).
     """
 
@@ -107,6 +112,7 @@ class AgentConfig:
     random_rollouts: int = 1
     search_workers: int = 1
     threads: int | None = None
+    compile: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -160,6 +166,8 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
         _positive_int(name, getattr(cfg, name))
     if cfg.threads is not None:
         _positive_int("threads", cfg.threads)
+    if not isinstance(cfg.compile, bool):
+        raise ValueError(f"compile must be True or False, got {cfg.compile!r}")
     rtol = cfg.policy_stall_rtol
     if rtol is not None and (isinstance(rtol, bool) or not isinstance(rtol, int | float) or not np.isfinite(rtol)
                              or rtol < 0):
@@ -321,8 +329,9 @@ class SPMTPILCO:
         }  # fmt: skip
 
     # ----------------------------------------------------------------- learning
-    def _propagator(self) -> Propagator:
-        return Propagator(self.spec, self.policy, self.model.factors(), self.target_cov, self.config.horizon)
+    def _propagator(self, compile: bool = False) -> Propagator:
+        return Propagator(self.spec, self.policy, self.model.factors(), self.target_cov, self.config.horizon,
+                          compile=compile)
 
     def _rollout(self, target: np.ndarray, random_actions: bool) -> dict[str, np.ndarray]:
         seed = int(self.np_rng.integers(2**31 - 1))
@@ -370,7 +379,7 @@ class SPMTPILCO:
         included) and ``trace``, the best objective after each iteration, from iteration 0 (the starting
         point; how fast the search converged).
         """
-        prop = self._propagator()
+        prop = self._propagator(compile=self.config.compile)
         params = [p for p in self.policy.parameters() if p.requires_grad]
         if self._workers is not None:
             self._workers.setup(prop, self.spec.start_mean, self.spec.start_cov, self.target_states)

@@ -26,12 +26,15 @@ the RBF policy, formed in the forward and, for the GP's ``inv_kernel`` diagonal 
 ``2 N^2 (2 (D + 1))`` products per pair); ``bound_s = n_exp / exp2_rate + n_flop / gemm_rate`` and
 ``x_bound = time / bound_s``.
 
+With ``--compile`` the propagation steps run through ``torch.compile`` (the agent's ``compile=True``); the
+warm-up evaluation, which compiles, is not timed, and its time is printed apart (``first s``).
+
 With ``--workers W`` the multi-target cases are timed again with the objective split over ``W``
 processes (the agent's ``search_workers``; the training targets shared out, see
 :mod:`spmt_rl.agents.workers`), against the bound shared by ``W`` cores.
 
 Usage: ``python benchmarks/bench_propagation.py [--quick] [--repeats R] [--threads T] [--workers W]
-[--device D] [--json FILE]``.
+[--compile] [--device D] [--json FILE]``.
 """
 
 from __future__ import annotations
@@ -71,6 +74,7 @@ TARGETS = {1: [0.0], 5: [-1.0, -0.5, 0.0, 0.5, 1.0]}
 
 
 DEVICE = torch.device("cpu")  # set from --device in main()
+COMPILE = False  # set from --compile in main()
 
 
 def _sync() -> None:
@@ -187,11 +191,12 @@ def peak_mb(fn) -> float:
 
 
 def prepare_case(case: Case):
-    """The case's agent and a function doing one J + dJ, warmed up once."""
+    """The case's agent, a function doing one J + dJ, warmed up once, and the warm-up's time (it compiles)."""
     agent = make_agent(case)
-    prop = agent._propagator()
+    prop = agent._propagator(compile=COMPILE)
+    t0 = time.perf_counter()
     evaluate(agent, prop)  # warm-up
-    return agent, (lambda: evaluate(agent, prop))
+    return agent, (lambda: evaluate(agent, prop)), time.perf_counter() - t0
 
 
 def time_case(case: Case, agent, one_eval, repeats: int, gemm: float, expr: float) -> dict:
@@ -219,10 +224,10 @@ def time_split(cases, prepared, rows, workers: int, repeats: int) -> None:
     print(f"\nobjective split over {workers} processes of {torch.get_num_threads()} thread(s):")
     print(f"{'case':<28} {'1 proc s':>8} {f'{workers} proc s':>8} {'speed-up':>8} {'x bound/' + str(workers):>10}")
     with ObjectiveWorkers(workers, torch.get_num_threads()) as pool:
-        for case, (agent, _, _), r in zip(cases, prepared, rows, strict=True):
+        for case, (agent, *_), r in zip(cases, prepared, rows, strict=True):
             if case.targets < 2:
                 continue
-            prop = agent._propagator()
+            prop = agent._propagator(compile=COMPILE)
             params = [p for p in agent.policy.parameters() if p.requires_grad]
             pool.setup(prop, agent.spec.start_mean, agent.spec.start_cov, agent.target_states)
 
@@ -273,34 +278,37 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu", help="where the agent computes (e.g. cuda; default cpu)")
     ap.add_argument("--workers", type=int, default=1,
                     help="also time the multi-target cases with the objective split over this many processes")
+    ap.add_argument("--compile", action="store_true", help="propagation steps through torch.compile")
     ap.add_argument("--json", default=None, help="also write the results to this file")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    global DEVICE
+    global DEVICE, COMPILE
     DEVICE = torch.device(args.device)
+    COMPILE = args.compile
     # the kernel takes its exponentials as exp2 (spmt_rl.moments._kernel.LOG2E), so exp2's rate is the bound's
     gemm, exp_plain, expr = gemm_rate(torch.get_num_threads()), exp_rate(torch.exp), exp_rate(torch.exp2)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs; "
           f"float64 GEMM {gemm / 1e9:.1f} GFLOP/s, exp2 {expr / 1e9:.3f} G elements/s "
-          f"(exp {exp_plain / 1e9:.3f}; exp2/exp = {expr / exp_plain:.2f})")
+          f"(exp {exp_plain / 1e9:.3f}; exp2/exp = {expr / exp_plain:.2f}); "
+          f"propagation {'compiled' if COMPILE else 'eager'}")
     rows = []
     head = (f"{'case':<28} {'support':>7} {'time s':>8} {'min s':>8} {'cpu s':>7} {'peak MB':>8} {'exp (M)':>8} "
-            f"{'GFLOP':>7} {'bound s':>8} {'x bound':>8}")
+            f"{'GFLOP':>7} {'bound s':>8} {'x bound':>8} {'first s':>8}")
     print(head)
     cases = QUICK if args.quick else CASES
     set_malloc(release=True)  # memory first (see there)
     prepared = []
     for case in cases:
-        agent, one_eval = prepare_case(case)
-        prepared.append((agent, one_eval, peak_mb(one_eval)))
+        agent, one_eval, first = prepare_case(case)
+        prepared.append((agent, one_eval, peak_mb(one_eval), first))
     set_malloc(release=False)
-    for case, (agent, one_eval, peak) in zip(cases, prepared, strict=True):
-        r = {**time_case(case, agent, one_eval, args.repeats, gemm, expr), "peak_mb": peak}
+    for case, (agent, one_eval, peak, first) in zip(cases, prepared, strict=True):
+        r = {**time_case(case, agent, one_eval, args.repeats, gemm, expr), "peak_mb": peak, "first_s": first}
         rows.append(r)
         print(f"{case.name:<28} {r['support']:>7} {r['time_s']:>8.3f} {r['min_s']:>8.3f} {r['cpu_s']:>7.3f} "
               f"{r['peak_mb']:>8.1f} {r['n_exp'] / 1e6:>8.1f} {r['n_flop'] / 1e9:>7.2f} {r['bound_s']:>8.3f} "
-              f"{r['x_bound']:>8.1f}",
+              f"{r['x_bound']:>8.1f} {r['first_s']:>8.1f}",
               flush=True)
     if args.workers > 1:
         time_split(cases, prepared, rows, args.workers, args.repeats)
@@ -311,7 +319,8 @@ def main(argv=None) -> int:
                   f"{r['time_s'] / base[(r['n'], r['policy'])]:.2f}x one target")
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"torch": torch.__version__, "threads": torch.get_num_threads(), "gemm_flops": gemm,
+            json.dump({"torch": torch.__version__, "threads": torch.get_num_threads(), "compile": COMPILE,
+                       "gemm_flops": gemm,
                        "exp2_per_s": expr, "exp_per_s": exp_plain, "cases": rows}, fh, indent=2)
     return 0
 

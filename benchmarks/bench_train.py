@@ -9,7 +9,7 @@ within 0.1 % (0.01 %) of its final value. The run directory is kept, so the run 
 Usage::
 
     python benchmarks/bench_train.py [--preset cartpole-exp1] [--seed 0] [--trials N] [--threads T] [--workers W]
-                                     [--rollouts 100] [--run-dir DIR] [--json FILE]
+                                     [--[no-]compile] [--rollouts 100] [--run-dir DIR] [--json FILE]
 
 With the defaults this is the paper's Experiment 1 as ``make train`` runs it (several hours on a
 2-core machine today); ``--trials 3`` gives a quick look at the first trials.
@@ -36,6 +36,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=None, help="torch threads per process (default: the preset's)")
     ap.add_argument("--workers", type=int, default=None,
                     help="processes sharing each policy search (default: the preset's)")
+    ap.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
+                    help="propagation through torch.compile (default: the preset's)")
     ap.add_argument("--rollouts", type=int, default=100, help="test rollouts per training target")
     ap.add_argument("--run-dir", type=Path, default=None, help="an empty or new directory (default: a temporary one)")
     ap.add_argument("--json", type=Path, default=None)
@@ -45,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     from spmt_rl.moments._kernel import extension_available
 
     logging.basicConfig(level=logging.WARNING)
-    names = {"threads": args.threads, "search_workers": args.workers}
+    names = {"threads": args.threads, "search_workers": args.workers, "compile": args.compile}
     overrides = {k: v for k, v in names.items() if v is not None}
     run_dir = args.run_dir or Path(tempfile.mkdtemp(prefix="bench_train_"))
     if run_dir.exists() and any(run_dir.iterdir()):
@@ -62,7 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = agents[0].config
     print(f"preset {args.preset}, seed {args.seed}, {len(rows)} trials, torch {torch.__version__}, "
           f"{torch.get_num_threads()} thread(s) x {cfg.search_workers} process(es) per search; "
-          f"C++ kernel {'on' if extension_available() else 'off'}; run directory {run_dir}")
+          f"C++ kernel {'on' if extension_available() else 'off'}; compile {'on' if cfg.compile else 'off'}; "
+          f"run directory {run_dir}")
     print(f"{'trial':>5} {'N':>5} {'sparse':>6} {'fit s':>7} {'search s':>9} {'iters':>6} {'evals':>6} "
           f"{'s/eval':>7} {'objective':>10} {'restart':>8}")
     for h in rows:
@@ -102,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
               f"({share[1e-3]:.0f} %); within 0.01 %: {past[1e-4]} ({share[1e-4]:.0f} %)")
     if args.json:
         args.json.write_text(json.dumps({"preset": args.preset, "seed": args.seed, "threads": torch.get_num_threads(),
-                                         "search_workers": cfg.search_workers,
+                                         "search_workers": cfg.search_workers, "compile": cfg.compile,
                                          "wall_s": total, "phases_s": phases, "evaluations": evals,
                                          "iterations": iters, "restarts": restarts, "restarts_won": won,
                                          "iterations_past_0.1%": past[1e-3], "iterations_past_0.01%": past[1e-4],

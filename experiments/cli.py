@@ -74,6 +74,9 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--workers", type=_positive, default=None,
                    help="processes sharing each policy search, the training targets split between them "
                         "(default: the preset's; new runs only)")
+    t.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
+                   help="compile the policy search's propagation with torch.compile (default: the preset's; "
+                        "new runs only)")
     t.add_argument("--policy-iters", type=_positive, default=None, help="L-BFGS iterations per policy search")
     t.add_argument("--policy-restarts", type=_non_negative, default=None,
                    help="further searches per trial from perturbed best parameters (new runs only)")
@@ -111,7 +114,7 @@ def _run(args: argparse.Namespace) -> int:
 
         run_dir = args.run_dir or Path("runs") / f"{args.preset}-seed{args.seed}"
         names = {"policy_iters": args.policy_iters, "policy_restarts": args.policy_restarts, "squash": args.squash,
-                 "threads": args.threads, "search_workers": args.workers}
+                 "threads": args.threads, "search_workers": args.workers, "compile": args.compile}
         overrides = {k: v for k, v in names.items() if v is not None}
         agent = train(args.preset, run_dir, args.trials, args.seed, progress=not args.no_progress, **overrides)
         log.info("done: %d trials, last cost sum %.3f", len(agent.history), agent.history[-1]["cost_sum"])

@@ -67,12 +67,15 @@ _CARTPOLE_SEARCH = dict(policy_iters=150, policy_restarts=1)
 _FIVE_TARGET_SEARCH = dict(_CARTPOLE_SEARCH, restart_trials=4, policy_stall_rtol=1e-4)
 # each policy search shared by two processes of one thread (two cores), the training targets split
 # between them; a single-target controller (Exp. 3) has nothing to split and runs in one process
-_TWO_CORES = dict(search_workers=2, threads=1)
+# and the search's propagation steps through torch.compile (0.5-0.75x the time per evaluation after a
+# compilation of 30-60 s per process; docs/results/benchmarks.md)
+_COMPILED = dict(compile=True)
+_TWO_CORES = dict(search_workers=2, threads=1, **_COMPILED)
 _ARM = dict(policy="affine", policy_iters=150)
 
 PRESETS: dict[str, Preset] = {
     "cartpole-single": Preset(
-        "SPMTCartPole-v0", AgentConfig([[0.0]], _xi(0, 0, 0, 0), **_CARTPOLE_SEARCH), trials=15,
+        "SPMTCartPole-v0", AgentConfig([[0.0]], _xi(0, 0, 0, 0), **_CARTPOLE_SEARCH, **_COMPILED), trials=15,
         description="one target (tau = 0), 15 trials",
     ),
     "cartpole-exp1": Preset(

@@ -37,9 +37,11 @@ def fitted(small_agent):
     return agent
 
 
-def test_split_objective_is_the_chunked_sum_bit_for_bit_and_the_objective_to_rounding(fitted):
+@pytest.mark.parametrize("compile", [False, pytest.param(True, marks=pytest.mark.slow)], ids=["eager", "compiled"])
+def test_split_objective_is_the_chunked_sum_bit_for_bit_and_the_objective_to_rounding(fitted, compile):
+    """Also with the compiled step: the workers compile the same code for their chunks as this process."""
     agent = fitted
-    prop = agent._propagator()
+    prop = agent._propagator(compile=compile)
     params = [p for p in agent.policy.parameters() if p.requires_grad]
     targets = agent.target_states
     one, g_one = _objective_and_grad(lambda: agent.objective(prop)[0], params)

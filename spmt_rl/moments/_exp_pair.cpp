@@ -813,21 +813,26 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> mean_rows_backward(
 
 }  // namespace
 
+// Schemas, then the CPU kernels: registered for the CPU dispatch key (not as composite kernels), so that
+// Python can give the operators shape-only ("fake") implementations for tracing (torch.compile).
 TORCH_LIBRARY(spmt_rl_exp_pair, m) {
   m.def("forward(Tensor p, Tensor r, Tensor beta_a, Tensor beta_b, Tensor? inv_kernel, int e, bool need_grad, "
-        "bool symmetric_diagonal, int f) -> (Tensor, Tensor, Tensor, Tensor)",
-        &exp_pair_forward);
+        "bool symmetric_diagonal, int f) -> (Tensor, Tensor, Tensor, Tensor)");
   m.def("pair_rows(Tensor support, Tensor mean, Tensor inv_l2, Tensor log_sv, Tensor g, Tensor logdet, "
-        "Tensor pair_a, Tensor pair_b) -> (Tensor, Tensor)",
-        &pair_rows);
+        "Tensor pair_a, Tensor pair_b) -> (Tensor, Tensor)");
   m.def("pair_rows_backward(Tensor support, Tensor mean, Tensor inv_l2, Tensor g, Tensor p, Tensor g1, Tensor? g2, "
         "Tensor beta_a, Tensor beta_b, Tensor uv, Tensor? uvw, Tensor pair_a, Tensor pair_b, int e, int f) "
-        "-> (Tensor, Tensor, Tensor)",
-        &pair_rows_backward);
+        "-> (Tensor, Tensor, Tensor)");
   m.def("mean_rows(Tensor support, Tensor mean, Tensor inv_l, Tensor log_sv, Tensor beta, Tensor chol) "
-        "-> (Tensor, Tensor, Tensor)",
-        &mean_rows);
+        "-> (Tensor, Tensor, Tensor)");
   m.def("mean_rows_backward(Tensor support, Tensor mean, Tensor inv_l, Tensor ci, Tensor bq, Tensor g_t, "
-        "Tensor g_mu) -> (Tensor, Tensor, Tensor)",
-        &mean_rows_backward);
+        "Tensor g_mu) -> (Tensor, Tensor, Tensor)");
+}
+
+TORCH_LIBRARY_IMPL(spmt_rl_exp_pair, CPU, m) {
+  m.impl("forward", &exp_pair_forward);
+  m.impl("pair_rows", &pair_rows);
+  m.impl("pair_rows_backward", &pair_rows_backward);
+  m.impl("mean_rows", &mean_rows);
+  m.impl("mean_rows_backward", &mean_rows_backward);
 }

@@ -123,12 +123,46 @@ def _build_extension():
         with _ninja_on_path():
             cpp_extension.load(name=_extension_name(), sources=[str(_SOURCE)], extra_cflags=_CFLAGS,
                                extra_ldflags=["-fopenmp"], is_python_module=False)
+        _register_fakes()
         return torch.ops.spmt_rl_exp_pair
     except Exception as exc:  # noqa: BLE001 - any failure (no compiler, no ninja, build error) means fallback
         last = (str(exc).strip().splitlines() or [""])[-1]
         _log.warning("spmt_rl.moments: C++ kernel unavailable, using the torch forward (%s: %s)",
                      type(exc).__name__, last)
         return None
+
+
+def _register_fakes() -> None:
+    """Shape-only implementations of the C++ operators, so that ``torch.compile`` traces through them (the
+    compiled propagation step, :class:`~spmt_rl.agents.propagation.Propagator` with ``compile=True``). Each
+    gives the shapes, dtype and device its kernel allocates (``tests/test_exp_pair_kernel.py`` checks them
+    with ``torch.library.opcheck``)."""
+    lib = "spmt_rl_exp_pair::"
+
+    def forward(p, r, beta_a, beta_b, inv_kernel, e, need_grad, symmetric_diagonal, f):
+        k, b, n, _ = p.shape
+        uv = p.new_empty((k, b, 2 * f, n) if need_grad else (0,))
+        uvw = p.new_empty((e, b, 2 * f, n) if need_grad and inv_kernel is not None else (0,))
+        return p.new_empty((k, b)), p.new_empty((e, b)), uv, uvw
+
+    def pair_rows(support, mean, inv_l2, log_sv, g, logdet, pair_a, pair_b):
+        shape = (pair_a.shape[0], mean.shape[0], support.shape[0], support.shape[1] + 1)
+        return support.new_empty(shape), support.new_empty(shape)
+
+    def pair_rows_backward(support, mean, inv_l2, g, p, g1, g2, beta_a, beta_b, uv, uvw, pair_a, pair_b, e, f):
+        k, b, d = pair_a.shape[0], mean.shape[0], support.shape[1]
+        return support.new_empty((k, b, d)), support.new_empty((k, b, d, d)), support.new_empty((k, b))
+
+    def mean_rows(support, mean, inv_l, log_sv, beta, chol):
+        b, e, (n, d) = mean.shape[0], inv_l.shape[0], support.shape
+        return support.new_empty((b, e)), support.new_empty((b, e, d)), support.new_empty((b, e, n))
+
+    def mean_rows_backward(support, mean, inv_l, ci, bq, g_t, g_mu):
+        b, e, d = mean.shape[0], inv_l.shape[0], support.shape[1]
+        return support.new_empty((b, e, d)), support.new_empty((b, e, d, d)), support.new_empty((b, e))
+
+    for fn in (forward, pair_rows, pair_rows_backward, mean_rows, mean_rows_backward):
+        torch.library.register_fake(lib + fn.__name__, fn)
 
 
 def _extension_name() -> str:
