@@ -29,6 +29,7 @@
 #include <initializer_list>
 #include <memory>
 #include <tuple>
+#include <vector>
 
 #if defined(__AVX__)
 #include <immintrin.h>
@@ -533,7 +534,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> exp_pair_forward(
 // i, with nu_i = X_i - m_t, u_a = L_a^{-1} nu_i (L_a^{-1} = diag(inv_l2_a)), log k_a = log s_a^2 - nu_i . u_a / 2
 // and the symmetric G = g[k, t]:
 //     p_i = [G u_a, log k_a - logdet[k, t] / 2 + u_a . G u_a / 2],   r_i = [u_b, log k_b + u_b . G u_b / 2].
-// Every unit (k, t) is O(N D^2) work and is computed whole by one thread: bitwise the same for any thread count.
+// Every unit (k, t) is O(N D^2) work and is computed whole by one thread (L support points per vector, in a fixed
+// order): bitwise the same for any thread count.
 
 struct RowArgs {
   const double *x, *m, *il2, *lsv, *g;
@@ -573,6 +575,27 @@ inline void sym_mv(const double* G, const double* v, double* out, int d) {
   }
 }
 
+// The same for L columns at once: out[c] = sum_j G[c, j] v[j], vectors of L support points.
+inline void sym_mv_v(const double* G, const vd* v, vd* out, int d) {
+  for (int c = 0; c < d; ++c) {
+    vd acc = vd{};
+    for (int j = 0; j < d; ++j) acc += splat(G[c * d + j]) * v[j];
+    out[c] = acc;
+  }
+}
+
+// N rounded up to a multiple of L.
+inline int64_t padded(int64_t n) { return (n + L - 1) / L * L; }
+
+// The support points transposed, D x padded(N), zero beyond N: vectors of L points per dimension.
+std::vector<double> transposed_support(const double* x, int64_t n, int64_t d) {
+  const int64_t np = padded(n);
+  std::vector<double> xt(d * np, 0.0);
+  for (int64_t i = 0; i < n; ++i)
+    for (int64_t j = 0; j < d; ++j) xt[j * np + i] = x[i * d + j];
+  return xt;
+}
+
 // (p, r), each (K, B, N, D + 1), from support (N, D), mean (B, D), inv_l2 (E, D), log_sv (E,), g (K, B, D, D),
 // logdet (K, B) and the pairs' outputs pair_a, pair_b (K,).
 std::tuple<at::Tensor, at::Tensor> pair_rows(const at::Tensor& support, const at::Tensor& mean, const at::Tensor& inv_l2,
@@ -590,27 +613,32 @@ std::tuple<at::Tensor, at::Tensor> pair_rows(const at::Tensor& support, const at
   const double *sp = lsv.data_ptr<double>(), *gp = gc.data_ptr<double>(), *ldp = ld.data_ptr<double>();
   const int64_t *pa = ia.data_ptr<int64_t>(), *pb = ib.data_ptr<int64_t>();
   double *po = p.data_ptr<double>(), *ro = r.data_ptr<double>();
+  const std::vector<double> xt = transposed_support(xp, n, d);
+  const int64_t np = padded(n);
   at::parallel_for(0, k_pairs * bsz, 1, [&](int64_t u0, int64_t u1) {
     for (int64_t unit = u0; unit < u1; ++unit) {
       const int64_t k = unit / bsz, t = unit % bsz, a = pa[k], b = pb[k];
       const double *G = gp + unit * d * d, *la = lp + a * d, *lb = lp + b * d, *mt = mp + t * d;
-      const double half_ld = 0.5 * ldp[unit];
-      double nu[MAX_C], ua[MAX_C], ub[MAX_C], uag[MAX_C], ubg[MAX_C];
-      for (int64_t i = 0; i < n; ++i) {
-        double qa = 0.0, qb = 0.0;
+      const vd half_ld = splat(0.5 * ldp[unit]), sa = splat(sp[a]), sb = splat(sp[b]), half = splat(0.5);
+      vd ua[MAX_C], ub[MAX_C], uag[MAX_C], ubg[MAX_C];
+      for (int64_t i0 = 0; i0 < n; i0 += L) {  // L support points per vector lane group
+        vd qa = vd{}, qb = vd{};
         for (int j = 0; j < d; ++j) {
-          nu[j] = xp[i * d + j] - mt[j];
-          ua[j] = nu[j] * la[j], ub[j] = nu[j] * lb[j];
-          qa += nu[j] * ua[j], qb += nu[j] * ub[j];
+          const vd nu = load(xt.data() + j * np + i0) - splat(mt[j]);
+          ua[j] = nu * splat(la[j]), ub[j] = nu * splat(lb[j]);
+          qa += nu * ua[j], qb += nu * ub[j];
         }
-        sym_mv(G, ua, uag, int(d));
-        sym_mv(G, ub, ubg, int(d));
-        double ga = 0.0, gb = 0.0;
+        sym_mv_v(G, ua, uag, int(d));
+        sym_mv_v(G, ub, ubg, int(d));
+        vd ga = vd{}, gb = vd{};
         for (int j = 0; j < d; ++j) ga += uag[j] * ua[j], gb += ubg[j] * ub[j];
-        double *pi = po + (unit * n + i) * c, *ri = ro + (unit * n + i) * c;
-        for (int j = 0; j < d; ++j) pi[j] = uag[j], ri[j] = ub[j];
-        pi[d] = (sp[a] - 0.5 * qa) + 0.5 * ga - half_ld;
-        ri[d] = (sp[b] - 0.5 * qb) + 0.5 * gb;
+        const vd alpha = (sa - half * qa) + half * ga - half_ld, gamma = (sb - half * qb) + half * gb;
+        const int lanes = int(std::min<int64_t>(L, n - i0));
+        for (int l = 0; l < lanes; ++l) {
+          double *pi = po + (unit * n + i0 + l) * c, *ri = ro + (unit * n + i0 + l) * c;
+          for (int j = 0; j < d; ++j) pi[j] = uag[j][l], ri[j] = ub[j][l];
+          pi[d] = alpha[l], ri[d] = gamma[l];
+        }
       }
     }
   });
@@ -619,7 +647,8 @@ std::tuple<at::Tensor, at::Tensor> pair_rows(const at::Tensor& support, const at
 
 // The backward of pair_rows composed with exp_pair_forward's backward, for the gradients g1 (K, B) of out1 and
 // g2 (E, B) of out2 (optional): (sum over i of d/dnu_i (K, B, D), d/dg (K, B, D, D), d/dlogdet (K, B)). uv, uvw
-// are exp_pair_forward's products; p, r are pair_rows' outputs (p[..., :D] = G u_a; r[..., :D] = u_b).
+// are exp_pair_forward's products; p is pair_rows' output, checked for its shape (its G u_a is recomputed: a
+// vector of points per product is cheaper than gathering it from p's rows).
 std::tuple<at::Tensor, at::Tensor, at::Tensor> pair_rows_backward(
     const at::Tensor& support, const at::Tensor& mean, const at::Tensor& inv_l2, const at::Tensor& g,
     const at::Tensor& p, const at::Tensor& g1, const std::optional<at::Tensor>& g2, const at::Tensor& beta_a,
@@ -650,48 +679,57 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> pair_rows_backward(
   auto gnu = at::empty({k_pairs, bsz, d}, opts), gg = at::empty({k_pairs, bsz, d, d}, opts);
   auto gld = at::empty({k_pairs, bsz}, opts);
   const double *xp = x.data_ptr<double>(), *mp = m.data_ptr<double>(), *lp = il2.data_ptr<double>();
-  const double *gp = gc.data_ptr<double>(), *pp = pc.data_ptr<double>(), *g1p = g1c.data_ptr<double>();
+  const double *gp = gc.data_ptr<double>(), *g1p = g1c.data_ptr<double>();
   const double *bap = ba.data_ptr<double>(), *bbp = bb.data_ptr<double>(), *uvp = uvc.data_ptr<double>();
   const double *g2p = has_w ? g2c.data_ptr<double>() : nullptr, *uvwp = has_w ? uvwc.data_ptr<double>() : nullptr;
   const int64_t *pa = ia.data_ptr<int64_t>(), *pb = ib.data_ptr<int64_t>();
   double *gnup = gnu.data_ptr<double>(), *ggp = gg.data_ptr<double>(), *gldp = gld.data_ptr<double>();
+  const std::vector<double> xt = transposed_support(xp, n, d);
+  const int64_t np = padded(n);
   at::parallel_for(0, k_pairs * bsz, 1, [&](int64_t u0, int64_t u1) {
+    std::vector<vd> acc_g(MAX_C * MAX_C);
     for (int64_t unit = u0; unit < u1; ++unit) {
       const int64_t k = unit / bsz, t = unit % bsz, a = pa[k], b = pb[k];
       const double *G = gp + unit * d * d, *la = lp + a * d, *lb = lp + b * d, *mt = mp + t * d;
-      const double s1 = g1p[unit], *bai = bap + k * n, *bbi = bbp + k * n;
+      const vd s1 = splat(g1p[unit]);
+      const double *bai = bap + k * n, *bbi = bbp + k * n;
       const double *left = uvp + unit * 2 * f * n, *right = left + f * n;  // rows c of [P, alpha], [R, gamma]
       const bool w = has_w && k < e;
-      const double s2 = w ? g2p[unit] : 0.0;
+      const vd s2 = splat(w ? g2p[unit] : 0.0), half = splat(0.5);
       const double *lw = w ? uvwp + unit * 2 * f * n : nullptr, *rw = w ? lw + f * n : nullptr;
-      double acc_g[MAX_C * MAX_C] = {}, acc_nu[MAX_C] = {}, acc_ld = 0.0;
-      double nu[MAX_C], ua[MAX_C], ub[MAX_C], ubg[MAX_C], gp_[MAX_C], gr[MAX_C], guag[MAX_C], gua[MAX_C];
-      for (int64_t i = 0; i < n; ++i) {
-        const double *pi = pp + (unit * n + i) * c;  // [G u_a, alpha]
-        const double wa = s1 * bai[i], wb = s1 * bbi[i];
+      std::fill(acc_g.begin(), acc_g.begin() + d * d, vd{});
+      vd acc_nu[MAX_C], acc_ld = vd{};
+      vd ua[MAX_C], ub[MAX_C], uag[MAX_C], ubg[MAX_C], gp_[MAX_C], gr[MAX_C], guag[MAX_C], gua[MAX_C];
+      for (int j = 0; j < d; ++j) acc_nu[j] = vd{};
+      for (int64_t i0 = 0; i0 < n; i0 += L) {
+        // the tail's missing points load as zero weights, so they add exact zeros
+        const int lanes = int(std::min<int64_t>(L, n - i0));
+        auto ld = [&](const double* q) { return lanes == L ? load(q + i0) : load_partial(q + i0, lanes); };
+        const vd wa = s1 * ld(bai), wb = s1 * ld(bbi);
         for (int j = 0; j <= d; ++j) {
-          gp_[j] = wa * left[j * n + i] + (w ? s2 * lw[j * n + i] : 0.0);
-          gr[j] = wb * right[j * n + i] + (w ? s2 * rw[j * n + i] : 0.0);
+          gp_[j] = wa * ld(left + j * n) + (w ? s2 * ld(lw + j * n) : vd{});
+          gr[j] = wb * ld(right + j * n) + (w ? s2 * ld(rw + j * n) : vd{});
         }
-        const double g_alpha = gp_[d], g_gamma = gr[d];
+        const vd g_alpha = gp_[d], g_gamma = gr[d];
         for (int j = 0; j < d; ++j) {
-          nu[j] = xp[i * d + j] - mt[j];
-          ua[j] = nu[j] * la[j], ub[j] = nu[j] * lb[j];
-          guag[j] = gp_[j] + 0.5 * g_alpha * ua[j];
+          const vd nu = load(xt.data() + j * np + i0) - splat(mt[j]);
+          ua[j] = nu * splat(la[j]), ub[j] = nu * splat(lb[j]);
+          guag[j] = gp_[j] + half * g_alpha * ua[j];
         }
-        sym_mv(G, ub, ubg, int(d));
-        sym_mv(G, guag, gua, int(d));
+        sym_mv_v(G, ua, uag, int(d));  // G u_a, p's first D columns
+        sym_mv_v(G, ub, ubg, int(d));
+        sym_mv_v(G, guag, gua, int(d));
         for (int j = 0; j < d; ++j) {
-          gua[j] += 0.5 * g_alpha * pi[j];
-          const double gub = gr[j] + g_gamma * ubg[j];
-          acc_nu[j] += gua[j] * la[j] - g_alpha * ua[j] + gub * lb[j] - g_gamma * ub[j];
-          for (int l = 0; l < d; ++l) acc_g[j * d + l] += ua[j] * guag[l] + 0.5 * g_gamma * ub[j] * ub[l];
+          gua[j] += half * g_alpha * uag[j];
+          const vd gub = gr[j] + g_gamma * ubg[j];
+          acc_nu[j] += gua[j] * splat(la[j]) - g_alpha * ua[j] + gub * splat(lb[j]) - g_gamma * ub[j];
+          for (int l = 0; l < d; ++l) acc_g[j * d + l] += ua[j] * guag[l] + half * g_gamma * ub[j] * ub[l];
         }
-        acc_ld -= 0.5 * g_alpha;
+        acc_ld -= half * g_alpha;
       }
-      for (int j = 0; j < d; ++j) gnup[unit * d + j] = acc_nu[j];
-      std::memcpy(ggp + unit * d * d, acc_g, sizeof(double) * d * d);
-      gldp[unit] = acc_ld;
+      for (int j = 0; j < d; ++j) gnup[unit * d + j] = hsum(acc_nu[j]);
+      for (int j = 0; j < d * d; ++j) ggp[unit * d * d + j] = hsum(acc_g[j]);
+      gldp[unit] = hsum(acc_ld);
     }
   });
   return {gnu, gg, gld};
