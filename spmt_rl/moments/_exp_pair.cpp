@@ -769,6 +769,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> mean_rows(const at::Tensor& suppo
   const double *xp = x.data_ptr<double>(), *mp = m.data_ptr<double>(), *lp = il.data_ptr<double>();
   const double *sp = lsv.data_ptr<double>(), *btp = bt.data_ptr<double>(), *cp = lc.data_ptr<double>();
   double *mup = mu.data_ptr<double>(), *tp = t.data_ptr<double>(), *bqp = bq.data_ptr<double>();
+  const std::vector<double> xt = transposed_support(xp, n, d);
+  const int64_t np = padded(n);
   at::parallel_for(0, bsz * e, 1, [&](int64_t u0, int64_t u1) {
     for (int64_t unit = u0; unit < u1; ++unit) {
       const int64_t tb = unit / e, a = unit % e;
@@ -776,23 +778,27 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> mean_rows(const at::Tensor& suppo
       double log_det = 0.0;
       for (int j = 0; j < d; ++j) log_det += std::log(C[j * d + j]);
       const double base = sp[a] - log_det;
-      double nut[MAX_C], w[MAX_C], acc_t[MAX_C] = {}, acc_mu = 0.0;
-      for (int64_t i = 0; i < n; ++i) {
-        double sq = 0.0;
+      vd nut[MAX_C], w[MAX_C], acc_t[MAX_C], acc_mu = vd{};
+      for (int j = 0; j < d; ++j) acc_t[j] = vd{};
+      for (int64_t i0 = 0; i0 < n; i0 += L) {  // L support points per vector; the tail's weights are zero
+        const int lanes = int(std::min<int64_t>(L, n - i0));
+        vd sq = vd{};
         for (int j = 0; j < d; ++j) {  // forward substitution: w = C^{-1} nut
-          nut[j] = (xp[i * d + j] - mt[j]) * la[j];
-          double v = nut[j];
-          for (int l = 0; l < j; ++l) v -= C[j * d + l] * w[l];
-          w[j] = v / C[j * d + j];
+          nut[j] = (load(xt.data() + j * np + i0) - splat(mt[j])) * splat(la[j]);
+          vd v = nut[j];
+          for (int l = 0; l < j; ++l) v -= splat(C[j * d + l]) * w[l];
+          w[j] = v / splat(C[j * d + j]);
           sq += w[j] * w[j];
         }
-        const double b = ba[i] * std::exp(base - 0.5 * sq);
-        bqp[unit * n + i] = b;
-        acc_mu += b;
-        for (int j = 0; j < d; ++j) acc_t[j] += b * nut[j];
+        double bl[L] = {};
+        for (int l = 0; l < lanes; ++l) bl[l] = ba[i0 + l] * std::exp(base - 0.5 * sq[l]);
+        const vd bv = load(bl);
+        std::memcpy(bqp + unit * n + i0, bl, sizeof(double) * lanes);
+        acc_mu += bv;
+        for (int j = 0; j < d; ++j) acc_t[j] += bv * nut[j];
       }
-      mup[unit] = acc_mu;
-      for (int j = 0; j < d; ++j) tp[unit * d + j] = acc_t[j];
+      mup[unit] = hsum(acc_mu);
+      for (int j = 0; j < d; ++j) tp[unit * d + j] = hsum(acc_t[j]);
     }
   });
   return {mu, t, bq};
@@ -819,21 +825,27 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> mean_rows_backward(
   const double *cip = cic.data_ptr<double>(), *bqp = bqc.data_ptr<double>(), *gtp = gtc.data_ptr<double>();
   const double* gmp = gmc.data_ptr<double>();
   double *gnup = gnu.data_ptr<double>(), *gnnp = gnn.data_ptr<double>(), *gsp = gsum.data_ptr<double>();
+  const std::vector<double> xt = transposed_support(xp, n, d);
+  const int64_t np = padded(n);
   at::parallel_for(0, bsz * e, 1, [&](int64_t u0, int64_t u1) {
+    std::vector<vd> acc_nn(MAX_C * MAX_C);
     for (int64_t unit = u0; unit < u1; ++unit) {
       const int64_t tb = unit / e, a = unit % e;
       const double *Ci = cip + unit * d * d, *la = lp + a * d, *mt = mp + tb * d, *gt = gtp + unit * d;
-      const double gm = gmp[unit];
-      double nut[MAX_C], v[MAX_C], acc_nu[MAX_C] = {}, acc_nn[MAX_C * MAX_C] = {}, acc_s = 0.0;
-      double bq_sum = 0.0;
-      for (int64_t i = 0; i < n; ++i) {
-        double dot = 0.0;
+      const vd gm = splat(gmp[unit]);
+      std::fill(acc_nn.begin(), acc_nn.begin() + d * d, vd{});
+      vd nut[MAX_C], v[MAX_C], acc_nu[MAX_C], acc_s = vd{}, bq_sum = vd{};
+      for (int j = 0; j < d; ++j) acc_nu[j] = vd{};
+      for (int64_t i0 = 0; i0 < n; i0 += L) {  // the tail's missing points have bq = 0: exact zeros
+        const int lanes = int(std::min<int64_t>(L, n - i0));
+        vd dot = vd{};
         for (int j = 0; j < d; ++j) {
-          nut[j] = (xp[i * d + j] - mt[j]) * la[j];
-          dot += nut[j] * gt[j];
+          nut[j] = (load(xt.data() + j * np + i0) - splat(mt[j])) * splat(la[j]);
+          dot += nut[j] * splat(gt[j]);
         }
-        const double b = bqp[unit * n + i], gl = (dot + gm) * b;
-        sym_mv(Ci, nut, v, int(d));
+        const double* bp = bqp + unit * n + i0;
+        const vd b = lanes == L ? load(bp) : load_partial(bp, lanes), gl = (dot + gm) * b;
+        sym_mv_v(Ci, nut, v, int(d));
         bq_sum += b;
         acc_s += gl;
         for (int j = 0; j < d; ++j) {
@@ -841,9 +853,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> mean_rows_backward(
           for (int l = 0; l < d; ++l) acc_nn[j * d + l] += gl * nut[j] * nut[l];
         }
       }
-      for (int j = 0; j < d; ++j) gnup[unit * d + j] = (acc_nu[j] + bq_sum * gt[j]) * la[j];
-      std::memcpy(gnnp + unit * d * d, acc_nn, sizeof(double) * d * d);
-      gsp[unit] = acc_s;
+      const double bs = hsum(bq_sum);
+      for (int j = 0; j < d; ++j) gnup[unit * d + j] = (hsum(acc_nu[j]) + bs * gt[j]) * la[j];
+      for (int j = 0; j < d * d; ++j) gnnp[unit * d * d + j] = hsum(acc_nn[j]);
+      gsp[unit] = hsum(acc_s);
     }
   });
   return {gnu, gnn, gsum};
