@@ -25,8 +25,8 @@ against the plain composition of the public transforms and against Monte Carlo.
 
 Compiled (``compile=True``): the step runs through ``torch.compile`` (forward and backward), which fuses its
 few hundred small operations into a handful of generated loops around the C++ GP kernels; on the 2-core
-machine of ``docs/results/benchmarks.md`` one ``J + dJ`` then takes 0.55-0.75x the eager time. The first
-evaluation in a process compiles (about 30-60 s per distinct set of shapes, and a C++ compiler is needed);
+machine of ``docs/results/benchmarks.md`` one ``J + dJ`` then takes 0.5-0.9x the eager time. The first
+evaluation in a process compiles (about 20-50 s per distinct set of shapes, and a C++ compiler is needed);
 the support size ``N`` is marked dynamic, so one compilation serves every dynamics model of a run and the
 generated code does not depend on which ``N`` came first (a resumed run computes as the original). The
 compiled step agrees with the eager one to rounding (fusion reorders sums), not bitwise. Where compiling
@@ -35,6 +35,7 @@ fails, one warning is logged and the eager step runs.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 from dataclasses import dataclass
@@ -232,15 +233,19 @@ class Propagator:
         pol = self.policy.moments_fn()
         step = self._compiled_step() if self.compile else self.step
         means, covs, ecs, vcs = [m], [S], [], []
-        for t in range(self.horizon):
-            if t == 0:
-                m, S = step(m, S, xi, pol)
-            else:  # the step also gives the cost of its start state x_t
-                m, S, ec, vc = step(m, S, xi, pol, centre)
-                ecs.append(ec)
-                vcs.append(vc)
-            means.append(m)
-            covs.append(S)
+        # more compiled variants (target counts, policies) than dynamo's default limit of 8 per function; set
+        # once per prediction, since entering the patch costs about 0.1 ms
+        limit = torch._dynamo.config.patch(recompile_limit=64) if self.compile else contextlib.nullcontext()
+        with limit:
+            for t in range(self.horizon):
+                if t == 0:
+                    m, S = step(m, S, xi, pol)
+                else:  # the step also gives the cost of its start state x_t
+                    m, S, ec, vc = step(m, S, xi, pol, centre)
+                    ecs.append(ec)
+                    vcs.append(vc)
+                means.append(m)
+                covs.append(S)
         ec, vc = self.cost(m, S, centre)
         ecs.append(ec)
         vcs.append(vc)
@@ -279,9 +284,8 @@ class _GuardedCompile:
     def __call__(self, prop, *args):
         if self.failed:
             return Propagator.step(prop, *args)
-        try:  # more variants (target counts, policies) than dynamo's default limit of 8 per function
-            with torch._dynamo.config.patch(recompile_limit=64):
-                return self.fn(prop, *args)
+        try:
+            return self.fn(prop, *args)
         except Exception as exc:  # noqa: BLE001 - if the eager step fails too, that is the error to report
             out = Propagator.step(prop, *args)
             self.failed = True
