@@ -45,6 +45,7 @@ import torch
 from torch import Tensor
 
 from spmt_rl.moments import GPFactors, gp_moments_prepared, prepare_gp
+from spmt_rl.moments.gp import mark_support_dynamic
 from spmt_rl.moments.transforms import _saturating_core, trig_core
 from spmt_rl.spec import GoalEnvSpec
 
@@ -118,11 +119,7 @@ class Propagator:
         self.gp = prepare_gp(*(t.detach() if t is not None else None for t in factors), validate=True)
         self.compile = bool(compile)
         if self.compile:  # one compiled graph for every support size N (see the module docstring)
-            g = self.gp
-            for t, dims in ((g.support, (0,)), (g.beta, (1,)), (g.beta_a, (1,)), (g.beta_b, (1,)),
-                            (g.inv_kernel, (1, 2))):
-                for d in dims:
-                    torch._dynamo.mark_dynamic(t, d)
+            mark_support_dynamic(self.gp)
 
         def ix(idx):
             return torch.tensor(idx, dtype=torch.long, device=dev)
@@ -206,12 +203,11 @@ class Propagator:
         S_next = S + Vd + C + C.mT
         return (m + Md, 0.5 * (S_next + S_next.mT)) + out
 
-    def _compiled_step(self):
-        """:meth:`step` through ``torch.compile`` (:func:`_compiled_step`), or the eager step where that failed."""
-        fn = _compiled_step()
-        if fn is None:
-            return self.step
-        return functools.partial(fn, self)
+    def _step_fn(self):
+        """The step :meth:`__call__` runs: :meth:`step`, or with ``compile`` the process's compiled one
+        (:func:`_compiled_step`; the eager one where compiling is unavailable)."""
+        fn = _compiled_step() if self.compile else None
+        return self.step if fn is None else functools.partial(fn, self)
 
     def cost_centre(self, target_states: Tensor) -> Tensor:
         """The cost's centre: augmented target states `(B, D + 2A)` from state-space targets `(B, D)`."""
@@ -231,7 +227,7 @@ class Propagator:
         S = _as_f64(start_cov, self.device).expand(B, D, D)
         centre = self.cost_centre(xi)
         pol = self.policy.moments_fn()
-        step = self._compiled_step() if self.compile else self.step
+        step = self._step_fn()
         means, covs, ecs, vcs = [m], [S], [], []
         # more compiled variants (target counts, policies) than dynamo's default limit of 8 per function; set
         # once per prediction, since entering the patch costs about 0.1 ms

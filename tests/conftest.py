@@ -1,8 +1,9 @@
 """Fixtures shared by the test modules; constants and plain helpers are in helpers.py."""
 
 import gymnasium as gym
+import helpers
 import pytest
-from helpers import SPEC, XI, cartpole_transitions
+from helpers import XI
 
 import spmt_rl  # noqa: F401  (registers the environments)
 
@@ -10,13 +11,7 @@ import spmt_rl  # noqa: F401  (registers the environments)
 @pytest.fixture(scope="session")
 def cartpole_gp():
     """A GP dynamics model fitted to 120 random cart-pole transitions (3 rollouts of 40 steps)."""
-    from spmt_rl.data import transition_dataset
-    from spmt_rl.gp import GPModel
-
-    X, Y = transition_dataset(*cartpole_transitions(3, 0), SPEC)
-    gp = GPModel(6, 4)
-    gp.fit(X, Y)
-    return gp
+    return helpers.cartpole_gp(3, 0)
 
 
 @pytest.fixture(scope="session")

@@ -51,6 +51,17 @@ def cartpole_transitions(n_rollouts, seed):
     return np.array(S), np.array(A), np.array(S1)
 
 
+def cartpole_gp(n_rollouts, seed):
+    """A GP dynamics model fitted to the transitions of :func:`cartpole_transitions`."""
+    from spmt_rl.data import transition_dataset
+    from spmt_rl.gp import GPModel
+
+    X, Y = transition_dataset(*cartpole_transitions(n_rollouts, seed), SPEC)
+    gp = GPModel(6, 4)
+    gp.fit(X, Y)
+    return gp
+
+
 # ----------------------------------------------------------------------------- experiments
 def zero_policy(states, targets):
     """The policy function that always pushes with force 0."""

@@ -4,6 +4,7 @@ for every support size and policy object, and the eager fallback."""
 
 import logging
 
+import helpers
 import pytest
 import torch
 from helpers import SPEC, XI, targets_state
@@ -64,15 +65,7 @@ def test_shape_functions_agree_with_the_kernels(ext):
 @pytest.fixture(scope="module")
 def cartpole_gp_small():
     """A GP fitted to 80 random transitions (another support size than ``cartpole_gp``'s 120)."""
-    from helpers import cartpole_transitions
-
-    from spmt_rl.data import transition_dataset
-    from spmt_rl.gp import GPModel
-
-    X, Y = transition_dataset(*cartpole_transitions(2, 1), SPEC)
-    gp = GPModel(6, 4)
-    gp.fit(X, Y)
-    return gp
+    return helpers.cartpole_gp(2, 1)
 
 
 def _affine(seed):

@@ -584,17 +584,21 @@ inline void sym_mv_v(const double* G, const vd* v, vd* out, int d) {
   }
 }
 
-// N rounded up to a multiple of L.
-inline int64_t padded(int64_t n) { return (n + L - 1) / L * L; }
+// The support points (N, D) transposed, D x np with N rounded up to a multiple of L and zeros beyond N, so
+// that one vector holds one dimension of L consecutive points.
+struct SupportT {
+  int64_t np;
+  std::vector<double> xt;
+  SupportT(const double* x, int64_t n, int64_t d) : np((n + L - 1) / L * L), xt(d * np, 0.0) {
+    for (int64_t i = 0; i < n; ++i)
+      for (int64_t j = 0; j < d; ++j) xt[j * np + i] = x[i * d + j];
+  }
+  // X_i[j] - m[j] for the L points from i0.
+  vd diff(int j, int64_t i0, const double* m) const { return load(xt.data() + j * np + i0) - splat(m[j]); }
+};
 
-// The support points transposed, D x padded(N), zero beyond N: vectors of L points per dimension.
-std::vector<double> transposed_support(const double* x, int64_t n, int64_t d) {
-  const int64_t np = padded(n);
-  std::vector<double> xt(d * np, 0.0);
-  for (int64_t i = 0; i < n; ++i)
-    for (int64_t j = 0; j < d; ++j) xt[j * np + i] = x[i * d + j];
-  return xt;
-}
+// The L doubles at p, or for the last, partial vector of a row its `lanes` doubles and zeros.
+inline vd load_lanes(const double* p, int lanes) { return lanes == L ? load(p) : load_partial(p, lanes); }
 
 // (p, r), each (K, B, N, D + 1), from support (N, D), mean (B, D), inv_l2 (E, D), log_sv (E,), g (K, B, D, D),
 // logdet (K, B) and the pairs' outputs pair_a, pair_b (K,).
@@ -613,8 +617,7 @@ std::tuple<at::Tensor, at::Tensor> pair_rows(const at::Tensor& support, const at
   const double *sp = lsv.data_ptr<double>(), *gp = gc.data_ptr<double>(), *ldp = ld.data_ptr<double>();
   const int64_t *pa = ia.data_ptr<int64_t>(), *pb = ib.data_ptr<int64_t>();
   double *po = p.data_ptr<double>(), *ro = r.data_ptr<double>();
-  const std::vector<double> xt = transposed_support(xp, n, d);
-  const int64_t np = padded(n);
+  const SupportT xt(xp, n, d);
   at::parallel_for(0, k_pairs * bsz, 1, [&](int64_t u0, int64_t u1) {
     for (int64_t unit = u0; unit < u1; ++unit) {
       const int64_t k = unit / bsz, t = unit % bsz, a = pa[k], b = pb[k];
@@ -624,7 +627,7 @@ std::tuple<at::Tensor, at::Tensor> pair_rows(const at::Tensor& support, const at
       for (int64_t i0 = 0; i0 < n; i0 += L) {  // L support points per vector lane group
         vd qa = vd{}, qb = vd{};
         for (int j = 0; j < d; ++j) {
-          const vd nu = load(xt.data() + j * np + i0) - splat(mt[j]);
+          const vd nu = xt.diff(j, i0, mt);
           ua[j] = nu * splat(la[j]), ub[j] = nu * splat(lb[j]);
           qa += nu * ua[j], qb += nu * ub[j];
         }
@@ -684,8 +687,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> pair_rows_backward(
   const double *g2p = has_w ? g2c.data_ptr<double>() : nullptr, *uvwp = has_w ? uvwc.data_ptr<double>() : nullptr;
   const int64_t *pa = ia.data_ptr<int64_t>(), *pb = ib.data_ptr<int64_t>();
   double *gnup = gnu.data_ptr<double>(), *ggp = gg.data_ptr<double>(), *gldp = gld.data_ptr<double>();
-  const std::vector<double> xt = transposed_support(xp, n, d);
-  const int64_t np = padded(n);
+  const SupportT xt(xp, n, d);
   at::parallel_for(0, k_pairs * bsz, 1, [&](int64_t u0, int64_t u1) {
     std::vector<vd> acc_g(MAX_C * MAX_C);
     for (int64_t unit = u0; unit < u1; ++unit) {
@@ -704,7 +706,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> pair_rows_backward(
       for (int64_t i0 = 0; i0 < n; i0 += L) {
         // the tail's missing points load as zero weights, so they add exact zeros
         const int lanes = int(std::min<int64_t>(L, n - i0));
-        auto ld = [&](const double* q) { return lanes == L ? load(q + i0) : load_partial(q + i0, lanes); };
+        auto ld = [&](const double* q) { return load_lanes(q + i0, lanes); };
         const vd wa = s1 * ld(bai), wb = s1 * ld(bbi);
         for (int j = 0; j <= d; ++j) {
           gp_[j] = wa * ld(left + j * n) + (w ? s2 * ld(lw + j * n) : vd{});
@@ -712,7 +714,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> pair_rows_backward(
         }
         const vd g_alpha = gp_[d], g_gamma = gr[d];
         for (int j = 0; j < d; ++j) {
-          const vd nu = load(xt.data() + j * np + i0) - splat(mt[j]);
+          const vd nu = xt.diff(j, i0, mt);
           ua[j] = nu * splat(la[j]), ub[j] = nu * splat(lb[j]);
           guag[j] = gp_[j] + half * g_alpha * ua[j];
         }
@@ -769,8 +771,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> mean_rows(const at::Tensor& suppo
   const double *xp = x.data_ptr<double>(), *mp = m.data_ptr<double>(), *lp = il.data_ptr<double>();
   const double *sp = lsv.data_ptr<double>(), *btp = bt.data_ptr<double>(), *cp = lc.data_ptr<double>();
   double *mup = mu.data_ptr<double>(), *tp = t.data_ptr<double>(), *bqp = bq.data_ptr<double>();
-  const std::vector<double> xt = transposed_support(xp, n, d);
-  const int64_t np = padded(n);
+  const SupportT xt(xp, n, d);
   at::parallel_for(0, bsz * e, 1, [&](int64_t u0, int64_t u1) {
     for (int64_t unit = u0; unit < u1; ++unit) {
       const int64_t tb = unit / e, a = unit % e;
@@ -784,7 +785,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> mean_rows(const at::Tensor& suppo
         const int lanes = int(std::min<int64_t>(L, n - i0));
         vd sq = vd{};
         for (int j = 0; j < d; ++j) {  // forward substitution: w = C^{-1} nut
-          nut[j] = (load(xt.data() + j * np + i0) - splat(mt[j])) * splat(la[j]);
+          nut[j] = (xt.diff(j, i0, mt)) * splat(la[j]);
           vd v = nut[j];
           for (int l = 0; l < j; ++l) v -= splat(C[j * d + l]) * w[l];
           w[j] = v / splat(C[j * d + j]);
@@ -825,8 +826,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> mean_rows_backward(
   const double *cip = cic.data_ptr<double>(), *bqp = bqc.data_ptr<double>(), *gtp = gtc.data_ptr<double>();
   const double* gmp = gmc.data_ptr<double>();
   double *gnup = gnu.data_ptr<double>(), *gnnp = gnn.data_ptr<double>(), *gsp = gsum.data_ptr<double>();
-  const std::vector<double> xt = transposed_support(xp, n, d);
-  const int64_t np = padded(n);
+  const SupportT xt(xp, n, d);
   at::parallel_for(0, bsz * e, 1, [&](int64_t u0, int64_t u1) {
     std::vector<vd> acc_nn(MAX_C * MAX_C);
     for (int64_t unit = u0; unit < u1; ++unit) {
@@ -840,11 +840,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> mean_rows_backward(
         const int lanes = int(std::min<int64_t>(L, n - i0));
         vd dot = vd{};
         for (int j = 0; j < d; ++j) {
-          nut[j] = (load(xt.data() + j * np + i0) - splat(mt[j])) * splat(la[j]);
+          nut[j] = (xt.diff(j, i0, mt)) * splat(la[j]);
           dot += nut[j] * splat(gt[j]);
         }
         const double* bp = bqp + unit * n + i0;
-        const vd b = lanes == L ? load(bp) : load_partial(bp, lanes), gl = (dot + gm) * b;
+        const vd b = load_lanes(bp, lanes), gl = (dot + gm) * b;
         sym_mv_v(Ci, nut, v, int(d));
         bq_sum += b;
         acc_s += gl;

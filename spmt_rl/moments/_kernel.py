@@ -135,8 +135,8 @@ def _build_extension():
 def _register_fakes() -> None:
     """Shape-only implementations of the C++ operators, so that ``torch.compile`` traces through them (the
     compiled propagation step, :class:`~spmt_rl.agents.propagation.Propagator` with ``compile=True``). Each
-    gives the shapes, dtype and device its kernel allocates (``tests/test_exp_pair_kernel.py`` checks them
-    with ``torch.library.opcheck``)."""
+    gives the shapes, dtype and device its kernel allocates (``tests/test_compile.py`` checks them with
+    ``torch.library.opcheck``)."""
     lib = "spmt_rl_exp_pair::"
 
     def forward(p, r, beta_a, beta_b, inv_kernel, e, need_grad, symmetric_diagonal, f):

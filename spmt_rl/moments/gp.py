@@ -237,6 +237,16 @@ def prepare_gp(support: Tensor, beta: Tensor, lengthscales: Tensor, signal_var: 
                       pairs, ia, ib, beta[ia], beta[ib], pair_of, pd, pd[:, :, None] * pd[:, None, :])
 
 
+def mark_support_dynamic(gp: PreparedGP) -> None:
+    """Mark the support-size dimension ``N`` of every `(.., N, ..)` tensor of ``gp`` dynamic for
+    ``torch.compile``, so that code compiled for one support size serves every other."""
+    for t, dims in ((gp.support, (0,)), (gp.beta, (1,)), (gp.beta_a, (1,)), (gp.beta_b, (1,)),
+                    (gp.inv_kernel, (1, 2))):
+        if t is not None:
+            for d in dims:
+                torch._dynamo.mark_dynamic(t, d)
+
+
 def gp_moments_prepared(mean: Tensor, cov: Tensor, gp: PreparedGP, *, solved_cross: bool = False
                         ) -> tuple[Tensor, Tensor, Tensor]:
     """:func:`gp_moments_from_factors` with its constants prepared (:func:`prepare_gp`); no checks.
