@@ -251,8 +251,17 @@ class Propagator:
 
 # Inductor's vectorised CPU code for this step's small float64 kernels wrote past its buffers (heap corruption
 # with AVX2, torch 2.13, targets batches of 2-5); the step's fused loops run over a few dozen elements, so
-# scalar code costs nothing measurable (docs/results/benchmarks.md).
-_INDUCTOR_OPTIONS = {"cpp.vec_isa_ok": False}
+# scalar code costs nothing measurable (docs/results/benchmarks.md). The C++ wrapper calls the step's few
+# hundred small kernels and operators from compiled code rather than Python (about 5 % of a five-target J + dJ).
+_INDUCTOR_OPTIONS = {"cpp.vec_isa_ok": False, "cpp_wrapper": True}
+
+
+class _NoShimNotice(logging.Filter):
+    """Drops inductor's compile-time notice that an operator without a C shim (the small linear algebra, the
+    C++ GP rows) is called through its dispatcher: that is how the C++ wrapper calls them, at full speed."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "missing a c-shim implementation" not in str(record.msg)
 
 
 @functools.cache
@@ -264,6 +273,7 @@ def _compiled_step():
         from spmt_rl.moments import _kernel
 
         _kernel.extension_available()  # the C++ operators and their shape functions, before tracing
+        logging.getLogger("torch._inductor.ir").addFilter(_NoShimNotice())
         return _GuardedCompile(torch.compile(Propagator.step, options=_INDUCTOR_OPTIONS))
     except Exception as exc:  # noqa: BLE001 - any failure means the eager step
         _log.warning("spmt_rl: torch.compile unavailable, the propagation runs eagerly (%s: %s)",

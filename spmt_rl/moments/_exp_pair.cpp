@@ -566,20 +566,25 @@ void check_rows_args(const at::Tensor& x, const at::Tensor& m, const at::Tensor&
     TORCH_CHECK(pa[j] >= 0 && pa[j] < e && pb[j] >= 0 && pb[j] < e, name, ": pair index out of range");
 }
 
-// G v for the symmetric D x D matrix G (row-major).
-inline void sym_mv(const double* G, const double* v, double* out, int d) {
-  for (int c = 0; c < d; ++c) {
-    double acc = 0.0;
-    for (int j = 0; j < d; ++j) acc += G[c * d + j] * v[j];
-    out[c] = acc;
-  }
+// f(std::integral_constant<int, d>{}) for d in [1, MAX_C - 1]: the row kernels are compiled for each input
+// dimension, so that their per-point vectors (D of them, and D x D accumulators) are fixed-size arrays the
+// compiler keeps in registers and fully unrolled loops.
+template <class F, int... Ds>
+void with_dim_impl(int d, F&& f, std::integer_sequence<int, Ds...>) {
+  ((d == Ds + 1 ? (f(std::integral_constant<int, Ds + 1>{}), true) : false) || ...);
 }
 
-// The same for L columns at once: out[c] = sum_j G[c, j] v[j], vectors of L support points.
-inline void sym_mv_v(const double* G, const vd* v, vd* out, int d) {
-  for (int c = 0; c < d; ++c) {
+template <class F>
+void with_dim(int64_t d, F&& f) {
+  with_dim_impl(int(d), f, std::make_integer_sequence<int, MAX_C - 1>{});
+}
+
+// out[c] = sum_j G[c, j] v[j] for the D x D matrix G (row-major), vectors of L support points.
+template <int D>
+inline void mat_vec(const double* G, const vd* v, vd* out) {
+  for (int c = 0; c < D; ++c) {
     vd acc = vd{};
-    for (int j = 0; j < d; ++j) acc += splat(G[c * d + j]) * v[j];
+    for (int j = 0; j < D; ++j) acc += splat(G[c * D + j]) * v[j];
     out[c] = acc;
   }
 }
@@ -618,32 +623,35 @@ std::tuple<at::Tensor, at::Tensor> pair_rows(const at::Tensor& support, const at
   const int64_t *pa = ia.data_ptr<int64_t>(), *pb = ib.data_ptr<int64_t>();
   double *po = p.data_ptr<double>(), *ro = r.data_ptr<double>();
   const SupportT xt(xp, n, d);
-  at::parallel_for(0, k_pairs * bsz, 1, [&](int64_t u0, int64_t u1) {
-    for (int64_t unit = u0; unit < u1; ++unit) {
-      const int64_t k = unit / bsz, t = unit % bsz, a = pa[k], b = pb[k];
-      const double *G = gp + unit * d * d, *la = lp + a * d, *lb = lp + b * d, *mt = mp + t * d;
-      const vd half_ld = splat(0.5 * ldp[unit]), sa = splat(sp[a]), sb = splat(sp[b]), half = splat(0.5);
-      vd ua[MAX_C], ub[MAX_C], uag[MAX_C], ubg[MAX_C];
-      for (int64_t i0 = 0; i0 < n; i0 += L) {  // L support points per vector lane group
-        vd qa = vd{}, qb = vd{};
-        for (int j = 0; j < d; ++j) {
-          const vd nu = xt.diff(j, i0, mt);
-          ua[j] = nu * splat(la[j]), ub[j] = nu * splat(lb[j]);
-          qa += nu * ua[j], qb += nu * ub[j];
-        }
-        sym_mv_v(G, ua, uag, int(d));
-        sym_mv_v(G, ub, ubg, int(d));
-        vd ga = vd{}, gb = vd{};
-        for (int j = 0; j < d; ++j) ga += uag[j] * ua[j], gb += ubg[j] * ub[j];
-        const vd alpha = (sa - half * qa) + half * ga - half_ld, gamma = (sb - half * qb) + half * gb;
-        const int lanes = int(std::min<int64_t>(L, n - i0));
-        for (int l = 0; l < lanes; ++l) {
-          double *pi = po + (unit * n + i0 + l) * c, *ri = ro + (unit * n + i0 + l) * c;
-          for (int j = 0; j < d; ++j) pi[j] = uag[j][l], ri[j] = ub[j][l];
-          pi[d] = alpha[l], ri[d] = gamma[l];
+  with_dim(d, [&](auto dim) {
+    constexpr int D = decltype(dim)::value;
+    at::parallel_for(0, k_pairs * bsz, 1, [&](int64_t u0, int64_t u1) {
+      for (int64_t unit = u0; unit < u1; ++unit) {
+        const int64_t k = unit / bsz, t = unit % bsz, a = pa[k], b = pb[k];
+        const double *G = gp + unit * D * D, *la = lp + a * D, *lb = lp + b * D, *mt = mp + t * D;
+        const vd half_ld = splat(0.5 * ldp[unit]), sa = splat(sp[a]), sb = splat(sp[b]), half = splat(0.5);
+        vd ua[D], ub[D], uag[D], ubg[D];
+        for (int64_t i0 = 0; i0 < n; i0 += L) {  // L support points per vector lane group
+          vd qa = vd{}, qb = vd{};
+          for (int j = 0; j < D; ++j) {
+            const vd nu = xt.diff(j, i0, mt);
+            ua[j] = nu * splat(la[j]), ub[j] = nu * splat(lb[j]);
+            qa += nu * ua[j], qb += nu * ub[j];
+          }
+          mat_vec<D>(G, ua, uag);
+          mat_vec<D>(G, ub, ubg);
+          vd ga = vd{}, gb = vd{};
+          for (int j = 0; j < D; ++j) ga += uag[j] * ua[j], gb += ubg[j] * ub[j];
+          const vd alpha = (sa - half * qa) + half * ga - half_ld, gamma = (sb - half * qb) + half * gb;
+          const int lanes = int(std::min<int64_t>(L, n - i0));
+          for (int l = 0; l < lanes; ++l) {
+            double *pi = po + (unit * n + i0 + l) * (D + 1), *ri = ro + (unit * n + i0 + l) * (D + 1);
+            for (int j = 0; j < D; ++j) pi[j] = uag[j][l], ri[j] = ub[j][l];
+            pi[D] = alpha[l], ri[D] = gamma[l];
+          }
         }
       }
-    }
+    });
   });
   return {p, r};
 }
@@ -688,51 +696,51 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> pair_rows_backward(
   const int64_t *pa = ia.data_ptr<int64_t>(), *pb = ib.data_ptr<int64_t>();
   double *gnup = gnu.data_ptr<double>(), *ggp = gg.data_ptr<double>(), *gldp = gld.data_ptr<double>();
   const SupportT xt(xp, n, d);
-  at::parallel_for(0, k_pairs * bsz, 1, [&](int64_t u0, int64_t u1) {
-    std::vector<vd> acc_g(MAX_C * MAX_C);
-    for (int64_t unit = u0; unit < u1; ++unit) {
-      const int64_t k = unit / bsz, t = unit % bsz, a = pa[k], b = pb[k];
-      const double *G = gp + unit * d * d, *la = lp + a * d, *lb = lp + b * d, *mt = mp + t * d;
-      const vd s1 = splat(g1p[unit]);
-      const double *bai = bap + k * n, *bbi = bbp + k * n;
-      const double *left = uvp + unit * 2 * f * n, *right = left + f * n;  // rows c of [P, alpha], [R, gamma]
-      const bool w = has_w && k < e;
-      const vd s2 = splat(w ? g2p[unit] : 0.0), half = splat(0.5);
-      const double *lw = w ? uvwp + unit * 2 * f * n : nullptr, *rw = w ? lw + f * n : nullptr;
-      std::fill(acc_g.begin(), acc_g.begin() + d * d, vd{});
-      vd acc_nu[MAX_C], acc_ld = vd{};
-      vd ua[MAX_C], ub[MAX_C], uag[MAX_C], ubg[MAX_C], gp_[MAX_C], gr[MAX_C], guag[MAX_C], gua[MAX_C];
-      for (int j = 0; j < d; ++j) acc_nu[j] = vd{};
-      for (int64_t i0 = 0; i0 < n; i0 += L) {
-        // the tail's missing points load as zero weights, so they add exact zeros
-        const int lanes = int(std::min<int64_t>(L, n - i0));
-        auto ld = [&](const double* q) { return load_lanes(q + i0, lanes); };
-        const vd wa = s1 * ld(bai), wb = s1 * ld(bbi);
-        for (int j = 0; j <= d; ++j) {
-          gp_[j] = wa * ld(left + j * n) + (w ? s2 * ld(lw + j * n) : vd{});
-          gr[j] = wb * ld(right + j * n) + (w ? s2 * ld(rw + j * n) : vd{});
+  with_dim(d, [&](auto dim) {
+    constexpr int D = decltype(dim)::value;
+    at::parallel_for(0, k_pairs * bsz, 1, [&](int64_t u0, int64_t u1) {
+      for (int64_t unit = u0; unit < u1; ++unit) {
+        const int64_t k = unit / bsz, t = unit % bsz, a = pa[k], b = pb[k];
+        const double *G = gp + unit * D * D, *la = lp + a * D, *lb = lp + b * D, *mt = mp + t * D;
+        const vd s1 = splat(g1p[unit]);
+        const double *bai = bap + k * n, *bbi = bbp + k * n;
+        const double *left = uvp + unit * 2 * f * n, *right = left + f * n;  // rows c of [P, alpha], [R, gamma]
+        const bool w = has_w && k < e;
+        const vd s2 = splat(w ? g2p[unit] : 0.0), half = splat(0.5);
+        const double *lw = w ? uvwp + unit * 2 * f * n : nullptr, *rw = w ? lw + f * n : nullptr;
+        vd acc_g[D * D] = {}, acc_nu[D] = {}, acc_ld = vd{};
+        vd ua[D], ub[D], uag[D], ubg[D], gp_[D + 1], gr[D + 1], guag[D], gua[D];
+        for (int64_t i0 = 0; i0 < n; i0 += L) {
+          // the tail's missing points load as zero weights, so they add exact zeros
+          const int lanes = int(std::min<int64_t>(L, n - i0));
+          auto ld = [&](const double* q) { return load_lanes(q + i0, lanes); };
+          const vd wa = s1 * ld(bai), wb = s1 * ld(bbi);
+          for (int j = 0; j <= D; ++j) {
+            gp_[j] = wa * ld(left + j * n) + (w ? s2 * ld(lw + j * n) : vd{});
+            gr[j] = wb * ld(right + j * n) + (w ? s2 * ld(rw + j * n) : vd{});
+          }
+          const vd g_alpha = gp_[D], g_gamma = gr[D];
+          for (int j = 0; j < D; ++j) {
+            const vd nu = xt.diff(j, i0, mt);
+            ua[j] = nu * splat(la[j]), ub[j] = nu * splat(lb[j]);
+            guag[j] = gp_[j] + half * g_alpha * ua[j];
+          }
+          mat_vec<D>(G, ua, uag);  // G u_a, p's first D columns
+          mat_vec<D>(G, ub, ubg);
+          mat_vec<D>(G, guag, gua);
+          for (int j = 0; j < D; ++j) {
+            gua[j] += half * g_alpha * uag[j];
+            const vd gub = gr[j] + g_gamma * ubg[j];
+            acc_nu[j] += gua[j] * splat(la[j]) - g_alpha * ua[j] + gub * splat(lb[j]) - g_gamma * ub[j];
+            for (int l = 0; l < D; ++l) acc_g[j * D + l] += ua[j] * guag[l] + half * g_gamma * ub[j] * ub[l];
+          }
+          acc_ld -= half * g_alpha;
         }
-        const vd g_alpha = gp_[d], g_gamma = gr[d];
-        for (int j = 0; j < d; ++j) {
-          const vd nu = xt.diff(j, i0, mt);
-          ua[j] = nu * splat(la[j]), ub[j] = nu * splat(lb[j]);
-          guag[j] = gp_[j] + half * g_alpha * ua[j];
-        }
-        sym_mv_v(G, ua, uag, int(d));  // G u_a, p's first D columns
-        sym_mv_v(G, ub, ubg, int(d));
-        sym_mv_v(G, guag, gua, int(d));
-        for (int j = 0; j < d; ++j) {
-          gua[j] += half * g_alpha * uag[j];
-          const vd gub = gr[j] + g_gamma * ubg[j];
-          acc_nu[j] += gua[j] * splat(la[j]) - g_alpha * ua[j] + gub * splat(lb[j]) - g_gamma * ub[j];
-          for (int l = 0; l < d; ++l) acc_g[j * d + l] += ua[j] * guag[l] + half * g_gamma * ub[j] * ub[l];
-        }
-        acc_ld -= half * g_alpha;
+        for (int j = 0; j < D; ++j) gnup[unit * D + j] = hsum(acc_nu[j]);
+        for (int j = 0; j < D * D; ++j) ggp[unit * D * D + j] = hsum(acc_g[j]);
+        gldp[unit] = hsum(acc_ld);
       }
-      for (int j = 0; j < d; ++j) gnup[unit * d + j] = hsum(acc_nu[j]);
-      for (int j = 0; j < d * d; ++j) ggp[unit * d * d + j] = hsum(acc_g[j]);
-      gldp[unit] = hsum(acc_ld);
-    }
+    });
   });
   return {gnu, gg, gld};
 }
@@ -772,35 +780,37 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> mean_rows(const at::Tensor& suppo
   const double *sp = lsv.data_ptr<double>(), *btp = bt.data_ptr<double>(), *cp = lc.data_ptr<double>();
   double *mup = mu.data_ptr<double>(), *tp = t.data_ptr<double>(), *bqp = bq.data_ptr<double>();
   const SupportT xt(xp, n, d);
-  at::parallel_for(0, bsz * e, 1, [&](int64_t u0, int64_t u1) {
-    for (int64_t unit = u0; unit < u1; ++unit) {
-      const int64_t tb = unit / e, a = unit % e;
-      const double *C = cp + unit * d * d, *la = lp + a * d, *mt = mp + tb * d, *ba = btp + a * n;
-      double log_det = 0.0;
-      for (int j = 0; j < d; ++j) log_det += std::log(C[j * d + j]);
-      const double base = sp[a] - log_det;
-      vd nut[MAX_C], w[MAX_C], acc_t[MAX_C], acc_mu = vd{};
-      for (int j = 0; j < d; ++j) acc_t[j] = vd{};
-      for (int64_t i0 = 0; i0 < n; i0 += L) {  // L support points per vector; the tail's weights are zero
-        const int lanes = int(std::min<int64_t>(L, n - i0));
-        vd sq = vd{};
-        for (int j = 0; j < d; ++j) {  // forward substitution: w = C^{-1} nut
-          nut[j] = (xt.diff(j, i0, mt)) * splat(la[j]);
-          vd v = nut[j];
-          for (int l = 0; l < j; ++l) v -= splat(C[j * d + l]) * w[l];
-          w[j] = v / splat(C[j * d + j]);
-          sq += w[j] * w[j];
+  with_dim(d, [&](auto dim) {
+    constexpr int D = decltype(dim)::value;
+    at::parallel_for(0, bsz * e, 1, [&](int64_t u0, int64_t u1) {
+      for (int64_t unit = u0; unit < u1; ++unit) {
+        const int64_t tb = unit / e, a = unit % e;
+        const double *C = cp + unit * D * D, *la = lp + a * D, *mt = mp + tb * D, *ba = btp + a * n;
+        double log_det = 0.0;
+        for (int j = 0; j < D; ++j) log_det += std::log(C[j * D + j]);
+        const double base = sp[a] - log_det;
+        vd nut[D], w[D], acc_t[D] = {}, acc_mu = vd{};
+        for (int64_t i0 = 0; i0 < n; i0 += L) {  // L support points per vector; the tail's weights are zero
+          const int lanes = int(std::min<int64_t>(L, n - i0));
+          vd sq = vd{};
+          for (int j = 0; j < D; ++j) {  // forward substitution: w = C^{-1} nut
+            nut[j] = (xt.diff(j, i0, mt)) * splat(la[j]);
+            vd v = nut[j];
+            for (int l = 0; l < j; ++l) v -= splat(C[j * D + l]) * w[l];
+            w[j] = v / splat(C[j * D + j]);
+            sq += w[j] * w[j];
+          }
+          double bl[L] = {};
+          for (int l = 0; l < lanes; ++l) bl[l] = ba[i0 + l] * std::exp(base - 0.5 * sq[l]);
+          const vd bv = load(bl);
+          std::memcpy(bqp + unit * n + i0, bl, sizeof(double) * lanes);
+          acc_mu += bv;
+          for (int j = 0; j < D; ++j) acc_t[j] += bv * nut[j];
         }
-        double bl[L] = {};
-        for (int l = 0; l < lanes; ++l) bl[l] = ba[i0 + l] * std::exp(base - 0.5 * sq[l]);
-        const vd bv = load(bl);
-        std::memcpy(bqp + unit * n + i0, bl, sizeof(double) * lanes);
-        acc_mu += bv;
-        for (int j = 0; j < d; ++j) acc_t[j] += bv * nut[j];
+        mup[unit] = hsum(acc_mu);
+        for (int j = 0; j < D; ++j) tp[unit * D + j] = hsum(acc_t[j]);
       }
-      mup[unit] = hsum(acc_mu);
-      for (int j = 0; j < d; ++j) tp[unit * d + j] = hsum(acc_t[j]);
-    }
+    });
   });
   return {mu, t, bq};
 }
@@ -827,37 +837,37 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> mean_rows_backward(
   const double* gmp = gmc.data_ptr<double>();
   double *gnup = gnu.data_ptr<double>(), *gnnp = gnn.data_ptr<double>(), *gsp = gsum.data_ptr<double>();
   const SupportT xt(xp, n, d);
-  at::parallel_for(0, bsz * e, 1, [&](int64_t u0, int64_t u1) {
-    std::vector<vd> acc_nn(MAX_C * MAX_C);
-    for (int64_t unit = u0; unit < u1; ++unit) {
-      const int64_t tb = unit / e, a = unit % e;
-      const double *Ci = cip + unit * d * d, *la = lp + a * d, *mt = mp + tb * d, *gt = gtp + unit * d;
-      const vd gm = splat(gmp[unit]);
-      std::fill(acc_nn.begin(), acc_nn.begin() + d * d, vd{});
-      vd nut[MAX_C], v[MAX_C], acc_nu[MAX_C], acc_s = vd{}, bq_sum = vd{};
-      for (int j = 0; j < d; ++j) acc_nu[j] = vd{};
-      for (int64_t i0 = 0; i0 < n; i0 += L) {  // the tail's missing points have bq = 0: exact zeros
-        const int lanes = int(std::min<int64_t>(L, n - i0));
-        vd dot = vd{};
-        for (int j = 0; j < d; ++j) {
-          nut[j] = (xt.diff(j, i0, mt)) * splat(la[j]);
-          dot += nut[j] * splat(gt[j]);
+  with_dim(d, [&](auto dim) {
+    constexpr int D = decltype(dim)::value;
+    at::parallel_for(0, bsz * e, 1, [&](int64_t u0, int64_t u1) {
+      for (int64_t unit = u0; unit < u1; ++unit) {
+        const int64_t tb = unit / e, a = unit % e;
+        const double *Ci = cip + unit * D * D, *la = lp + a * D, *mt = mp + tb * D, *gt = gtp + unit * D;
+        const vd gm = splat(gmp[unit]);
+        vd nut[D], v[D], acc_nn[D * D] = {}, acc_nu[D] = {}, acc_s = vd{}, bq_sum = vd{};
+        for (int64_t i0 = 0; i0 < n; i0 += L) {  // the tail's missing points have bq = 0: exact zeros
+          const int lanes = int(std::min<int64_t>(L, n - i0));
+          vd dot = vd{};
+          for (int j = 0; j < D; ++j) {
+            nut[j] = (xt.diff(j, i0, mt)) * splat(la[j]);
+            dot += nut[j] * splat(gt[j]);
+          }
+          const double* bp = bqp + unit * n + i0;
+          const vd b = load_lanes(bp, lanes), gl = (dot + gm) * b;
+          mat_vec<D>(Ci, nut, v);
+          bq_sum += b;
+          acc_s += gl;
+          for (int j = 0; j < D; ++j) {
+            acc_nu[j] -= gl * v[j];
+            for (int l = 0; l < D; ++l) acc_nn[j * D + l] += gl * nut[j] * nut[l];
+          }
         }
-        const double* bp = bqp + unit * n + i0;
-        const vd b = load_lanes(bp, lanes), gl = (dot + gm) * b;
-        sym_mv_v(Ci, nut, v, int(d));
-        bq_sum += b;
-        acc_s += gl;
-        for (int j = 0; j < d; ++j) {
-          acc_nu[j] -= gl * v[j];
-          for (int l = 0; l < d; ++l) acc_nn[j * d + l] += gl * nut[j] * nut[l];
-        }
+        const double bs = hsum(bq_sum);
+        for (int j = 0; j < D; ++j) gnup[unit * D + j] = (hsum(acc_nu[j]) + bs * gt[j]) * la[j];
+        for (int j = 0; j < D * D; ++j) gnnp[unit * D * D + j] = hsum(acc_nn[j]);
+        gsp[unit] = hsum(acc_s);
       }
-      const double bs = hsum(bq_sum);
-      for (int j = 0; j < d; ++j) gnup[unit * d + j] = (hsum(acc_nu[j]) + bs * gt[j]) * la[j];
-      for (int j = 0; j < d * d; ++j) gnnp[unit * d * d + j] = hsum(acc_nn[j]);
-      gsp[unit] = hsum(acc_s);
-    }
+    });
   });
   return {gnu, gnn, gsum};
 }
