@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install --upgrade pip
 	$(PIP) install torch==2.13.0
-	$(PIP) install -e '.[dev]'
+	$(PIP) install -e '.[dev,sweep]'
 	touch $(STAMP)
 
 test: install
@@ -40,29 +40,20 @@ train: install
 	@echo "checkpoint, TensorBoard logs (per-trial predicted-vs-incurred cost figures): $(RUN)"
 	@echo "evaluation: $(RUN)/evaluation.json;  view with: make tensorboard"
 
-# The paper's three cart-pole experiments, SEEDS seeds each, with the presets' search settings
-# (150 iterations, one restart per search, with five targets in the first four policy trials only; the run
-# names say restart1). Each run trains (resuming from its checkpoint),
-# then evaluates by the paper's protocol; an interrupted campaign continues where it stopped. The runs go one
-# after another: each five-target run uses two cores itself (its presets split every policy search over two
-# one-thread processes).
-SEEDS ?= 0 1 2
-EXPERIMENTS := $(foreach e,exp1 exp2 exp3,$(foreach s,$(SEEDS),cartpole-$(e)-restart1-seed$(s)))
-.PHONY: $(EXPERIMENTS)
-experiments: $(EXPERIMENTS)
+# The paper's three cart-pole experiments, SEEDS seeds each, as one sweep (`spmt-rl sweep`): as many jobs at
+# once as there are cores, one torch thread each; each job trains its run (resuming from its checkpoint),
+# then evaluates it by the paper's protocol. Started again, it redoes nothing that finished. Runs in
+# $(SWEEP_DIR)/<experiment>-seed<S>; `make report` pools them by configuration.
+SEEDS ?= range(10)
+SWEEP_DIR ?= runs/sweep-paper
+experiments: install
+	$(VENV)/bin/spmt-rl sweep -m experiment=cartpole-exp1,cartpole-exp2,cartpole-exp3 'seed=$(SEEDS)' \
+		hydra.sweep.dir=$(SWEEP_DIR)
 	$(MAKE) report
 
-$(EXPERIMENTS): install
-	$(VENV)/bin/spmt-rl train --preset $(firstword $(subst -restart1-, ,$@)) --seed $(lastword $(subst seed, ,$@)) \
-		--no-progress --run-dir runs/$@ >> runs/$@.log 2>&1
-	$(VENV)/bin/spmt-rl evaluate runs/$@ --rollouts 100 --generalisation >> runs/$@.log 2>&1
-	@echo "$@: runs/$@/results.json, runs/$@/figures/"
-
-# the pooled table beside the paper's numbers and the seed-averaged Figure 3 of every finished run
-FINISHED = $(patsubst %/results.json,%,$(wildcard $(addsuffix /results.json,$(addprefix runs/,$(EXPERIMENTS)))))
+# the pooled table beside the paper's numbers and the seed-averaged Figure 3 of every finished run of the sweep
 report: install
-	$(if $(FINISHED),$(VENV)/bin/spmt-rl report $(FINISHED) --figure docs/figures/comparison.png,\
-		@echo "no evaluated runs yet (runs/cartpole-exp*-restart1-seed*/results.json); see make experiments")
+	$(VENV)/bin/spmt-rl report $(SWEEP_DIR) --figure docs/figures/comparison.png
 
 tensorboard: install
 	$(VENV)/bin/tensorboard --logdir runs

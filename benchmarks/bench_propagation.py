@@ -19,12 +19,13 @@ peak memory of one evaluation, measured before all timings (tracemalloc cannot s
 ``VmHWM`` of this process after resetting it through ``/proc/self/clear_refs``, with glibc set to return
 freed tensors to the OS; the timings then run with the allocator's steady state, see :func:`set_malloc`),
 and the bound. The bound: the float64 GEMM rate and ``torch.exp2`` throughput (the kernel's
-exponential; ``torch.exp``'s is printed beside it) are measured in the same run; one evaluation needs
+exponential; ``torch.exp``'s is printed beside it) are measured right before each timed evaluation (and
+once at the start, printed in the header); one evaluation needs
 ``n_exp`` kernel exponentials (the ``N x N`` matrices of the output pairs ``a <= b`` of the dynamics GP and of
 the RBF policy, formed in the forward and, for the GP's ``inv_kernel`` diagonal pairs, never again) and
 ``n_flop`` GEMM flops (the exponent GEMM ``2 N^2 (D + 2)``, the forward contractions and the backward's
-``2 N^2 (2 (D + 1))`` products per pair); ``bound_s = n_exp / exp2_rate + n_flop / gemm_rate`` and
-``x_bound = time / bound_s``.
+``2 N^2 (2 (D + 1))`` products per pair); ``bound_s = n_exp / exp2_rate + n_flop / gemm_rate`` (the median
+over the repeats) and ``x_bound = time / bound_s``.
 
 With ``--compile`` the propagation steps run through ``torch.compile`` (the agent's ``compile=True``); the
 warm-up evaluation, which compiles, is not timed, and its time is printed apart (``first s``).
@@ -199,20 +200,24 @@ def prepare_case(case: Case):
     return agent, (lambda: evaluate(agent, prop)), time.perf_counter() - t0
 
 
-def time_case(case: Case, agent, one_eval, repeats: int, gemm: float, expr: float) -> dict:
-    times, cpu = [], []
+def time_case(case: Case, agent, one_eval, repeats: int) -> dict:
+    """``repeats`` timed evaluations, each right after a measurement of the GEMM and exp2 rates, so that the
+    bound is measured under the same machine conditions as the evaluation beside it (on a shared virtual
+    machine both drift by 10 % and more within minutes); ``x_bound`` is the median time over the median
+    bound."""
+    n_exp, n_flop = counts(agent)
+    times, cpu, bounds = [], [], []
     for _ in range(repeats):
+        bounds.append(n_exp / exp_rate(torch.exp2) + n_flop / gemm_rate(torch.get_num_threads()))
         t0, c0 = time.perf_counter(), time.process_time()
         loss = one_eval()
         _sync()
         times.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
-    t = statistics.median(times)
-    n_exp, n_flop = counts(agent)
-    bound = n_exp / expr + n_flop / gemm
+    t, bound = statistics.median(times), statistics.median(bounds)
     return {**asdict(case), "support": int(agent.model.factors().support.shape[0]), "J": loss, "time_s": t,
             "min_s": min(times), "cpu_s": min(cpu), "n_exp": n_exp, "n_flop": n_flop, "bound_s": bound,
-            "x_bound": t / bound}
+            "bounds_s": bounds, "times_s": times, "x_bound": t / bound}
 
 
 def time_split(cases, prepared, rows, workers: int, repeats: int) -> None:
@@ -304,11 +309,11 @@ def main(argv=None) -> int:
         prepared.append((agent, one_eval, peak_mb(one_eval), first))
     set_malloc(release=False)
     for case, (agent, one_eval, peak, first) in zip(cases, prepared, strict=True):
-        r = {**time_case(case, agent, one_eval, args.repeats, gemm, expr), "peak_mb": peak, "first_s": first}
+        r = {**time_case(case, agent, one_eval, args.repeats), "peak_mb": peak, "first_s": first}
         rows.append(r)
         print(f"{case.name:<28} {r['support']:>7} {r['time_s']:>8.3f} {r['min_s']:>8.3f} {r['cpu_s']:>7.3f} "
               f"{r['peak_mb']:>8.1f} {r['n_exp'] / 1e6:>8.1f} {r['n_flop'] / 1e9:>7.2f} {r['bound_s']:>8.3f} "
-              f"{r['x_bound']:>8.1f} {r['first_s']:>8.1f}",
+              f"{r['x_bound']:>8.2f} {r['first_s']:>8.1f}",
               flush=True)
     if args.workers > 1:
         time_split(cases, prepared, rows, args.workers, args.repeats)

@@ -2,10 +2,12 @@
 
     spmt-rl train --preset cartpole-exp1 [--trials N] [--seed S] [--run-dir DIR]
     spmt-rl evaluate RUN_DIR [--rollouts N] [--generalisation]
-    spmt-rl report RUN_DIR... [--figure PNG]
+    spmt-rl report RUN_OR_SWEEP_DIR... [--figure PNG]
+    spmt-rl sweep [-m] [experiment=PRESET,...] [seed=...] [experiment.agent.FIELD=...] [hydra options]
 
 This module only parses arguments; the work is done by :mod:`spmt_rl.experiments.runs` and the
-protocols. ``train`` on an existing run directory resumes it.
+protocols. ``train`` on an existing run directory resumes it. ``sweep`` hands its arguments to Hydra
+(:mod:`spmt_rl.experiments.sweep`).
 """
 
 from __future__ import annotations
@@ -24,18 +26,31 @@ __all__ = ["main", "report"]
 log = logging.getLogger("spmt_rl")
 
 
+def _results_files(dirs: list[Path]) -> list[Path]:
+    """``results.json`` of each run directory; a directory that is not a run (a sweep's) stands for every
+    run below it."""
+    files = []
+    for d in map(Path, dirs):
+        f = d / "results.json"
+        if f.exists():
+            files.append(f)
+            continue
+        found = sorted(d.rglob("results.json"))
+        if not found:
+            raise FileNotFoundError(f"no results.json in or below {d}: evaluate its runs first "
+                                    f"(`spmt-rl evaluate RUN --generalisation`)")
+        files += found
+    return files
+
+
 def report(run_dirs: list[Path], figure: Path | None = None) -> str:
-    """The table of several runs' ``results.json`` beside the paper's numbers; with ``figure``, also the
-    seed-averaged cost curves of every experiment in one plot saved there (PNG)."""
+    """The table of runs' ``results.json`` beside the paper's numbers, and the runs pooled by configuration
+    over their seeds; with ``figure``, also the seed-averaged cost curves of every experiment in one plot
+    saved there (PNG). A directory that is not a run (a sweep's) stands for every evaluated run below it."""
     from .figures import comparison_figure
     from .report import aggregate_seeds, report_table
 
-    rows = []
-    for d in run_dirs:
-        f = Path(d) / "results.json"
-        if not f.exists():
-            raise FileNotFoundError(f"{f} not found: run `spmt-rl evaluate {d} --generalisation` first")
-        rows.append(json.loads(f.read_text()))
+    rows = [json.loads(f.read_text()) for f in _results_files(run_dirs)]
     if figure is not None:
         figure.parent.mkdir(parents=True, exist_ok=True)
         comparison_figure(aggregate_seeds(rows)).savefig(figure)
@@ -61,6 +76,8 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="spmt-rl", description=__doc__.split("\n\n")[0])
     parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
     sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("sweep", help="train and evaluate many runs with Hydra (spmt-rl sweep --help)",
+                   add_help=False)
     presets = "\n".join(f"  {k:<26} {p.description}" for k, p in PRESETS.items())
     t = sub.add_parser("train", help="train (or resume) a preset", epilog=f"presets:\n{presets}",
                        formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
@@ -88,8 +105,8 @@ def _parser() -> argparse.ArgumentParser:
                    help=f"rollouts per training target, arm: per block (default {EVAL_ROLLOUTS})")
     e.add_argument("--generalisation", action="store_true",
                    help="cart-pole: also the paper's protocol (100 rollouts at -1.5, -1.4, ..., 1.5 m), figures")
-    r = sub.add_parser("report", help="cart-pole runs' results beside the paper's numbers")
-    r.add_argument("run_dirs", type=Path, nargs="+")
+    r = sub.add_parser("report", help="cart-pole runs' results beside the paper's numbers, pooled over seeds")
+    r.add_argument("run_dirs", type=Path, nargs="+", help="run directories, or sweep directories (every run below)")
     r.add_argument("--figure", type=Path, default=None,
                    help="also save the experiments' seed-averaged cost curves in one plot (PNG)")
     return parser
@@ -97,6 +114,11 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the command; user errors print one line to stderr and return 2 (``--debug``: the traceback)."""
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["sweep"]:  # Hydra parses the rest (its overrides, -m, --help, --cfg)
+        from .sweep import main as sweep
+
+        return sweep(argv[1:])
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%Y-%m-%d %H:%M:%S")
     try:

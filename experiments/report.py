@@ -14,7 +14,7 @@ import numpy as np
 
 from spmt_rl.agents import AgentConfig
 
-__all__ = ["PAPER", "POOLED", "aggregate_seeds", "report_table"]
+__all__ = ["CRITERIA", "PAPER", "POOLED", "aggregate_seeds", "report_table"]
 
 #: Expected and incurred cost per step at ``tau = -0.5`` m from the captions of Figure 4 of the paper.
 PAPER = {"exp1": (0.2399, 0.2380), "exp2": (0.2337, 0.2305), "exp3": (0.1598, 0.1419)}
@@ -28,6 +28,11 @@ def _paper_key(name: str) -> str | None:
 
 #: The scalar results of one run that :func:`aggregate_seeds` pools over seeds.
 POOLED = ("expected_at_-0.5", "incurred_at_-0.5", "mean_cost_covered", "mean_cost_between", "max_cost_covered")
+
+#: The paper's cart-pole criteria, per seed: ``(name, result key, largest value that meets it)``. Exp. 1's
+#: claim is a cost per step of at most about 0.3 at every test target the training targets' ``Xi`` covers.
+CRITERIA = (("every covered target <= 0.3", "max_cost_covered", 0.3),
+            ("covered mean <= 0.3", "mean_cost_covered", 0.3))
 
 
 #: Agent settings that name an experiment rather than vary within one (left out of its label).
@@ -59,7 +64,8 @@ def aggregate_seeds(rows: Sequence[dict[str, Any]], covered: float = 1.2) -> lis
     Returns:
         One dict per experiment, in first-seen order: ``group``, ``seeds``, ``n``; for each key of
         :data:`POOLED` the ``mean``, ``min`` and ``max`` over seeds (``{key}_mean`` ...; None where a run
-        lacks it); and, where every run has the same test targets, ``targets`` `(T,)`, ``seed_curves``
+        lacks it); ``meets``: for each of :data:`CRITERIA` the number of seeds that meet it (None where a
+        run lacks the number); and, where every run has the same test targets, ``targets`` `(T,)`, ``seed_curves``
         `(n, T)` (each seed's mean cost per step per test target), ``seed_mean_curve`` `(T,)` (their
         average over seeds), ``training_targets`` (of the first run) and ``max_seed_mean_covered`` (its
         maximum over ``|tau| <= covered``: the number the paper's "<= 0.3 at every covered target" is about).
@@ -84,6 +90,10 @@ def aggregate_seeds(rows: Sequence[dict[str, Any]], covered: float = 1.2) -> lis
             agg[f"{k}_mean"] = float(a.mean()) if ok else None
             agg[f"{k}_min"] = float(a.min()) if ok else None
             agg[f"{k}_max"] = float(a.max()) if ok else None
+        agg["meets"] = {}
+        for label, k, limit in CRITERIA:
+            vals = [r.get(k) for r in runs]
+            agg["meets"][label] = sum(v <= limit for v in vals) if all(v is not None for v in vals) else None
         gens = [r.get("generalisation") for r in runs]
         if all(g is not None for g in gens):
             tts = [np.asarray(g["targets"], dtype=np.float64) for g in gens]
@@ -152,16 +162,22 @@ def _pooled_table(groups: Sequence[dict[str, Any]]) -> str:
             return "-"
         return f"{g[f'{k}_mean']:.4f} [{g[f'{k}_min']:.4f}, {g[f'{k}_max']:.4f}]"
 
-    header = ("experiment", "seeds", "covered", "worst covered target", "between", "incurred@-0.5")
+    def meets(g, label) -> str:
+        k = g.get("meets", {}).get(label)
+        return "-" if k is None else f"{k}/{g['n']}"
+
+    header = ("experiment", "seeds", "covered", "worst covered target", "between", "incurred@-0.5",
+              *(label for label, _, _ in CRITERIA))
     lines = [
         (g["group"], ",".join(str(s) for s in g["seeds"]), span(g, "mean_cost_covered"),
          "-" if g.get("max_seed_mean_covered") is None else f"{g['max_seed_mean_covered']:.4f}",
-         span(g, "mean_cost_between"), span(g, "incurred_at_-0.5"))
+         span(g, "mean_cost_between"), span(g, "incurred_at_-0.5"), *(meets(g, label) for label, _, _ in CRITERIA))
         for g in groups
     ]  # fmt: skip
     out = [_text_table(header, lines)]
     out.append(
         "pooled over seeds: mean [min, max]; worst covered target: the largest cost per step over "
-        "|tau| <= 1.2 m of the seed-averaged curve (the paper's claim: <= 0.3)"
+        "|tau| <= 1.2 m of the seed-averaged curve (the paper's claim: <= 0.3); the last columns: seeds that "
+        "meet each criterion"
     )
     return "\n".join(out)

@@ -1,7 +1,8 @@
 """The one writer of a run's test results: ``results.json``, ``figures/`` and TensorBoard ``eval/...``.
 
 Every protocol (cart-pole, arm) hands over its own numbers; the writer adds what every run shares
-(:func:`run_summary`) and stores the figures as PNG files and in the run's TensorBoard log.
+(:func:`run_summary`), stores the figures as PNG files and in the run's TensorBoard log, and gives the run
+one entry in TensorBoard's HParams dashboard (its configuration and final numbers, :func:`write_hparams`).
 """
 
 from __future__ import annotations
@@ -14,7 +15,10 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Artifact", "run_summary", "se95", "write_results"]
+__all__ = ["HPARAMS_DIR", "Artifact", "run_summary", "se95", "write_hparams", "write_results"]
+
+#: The sub-directory of a run that holds its HParams entry (one per run: rewritten on re-evaluation).
+HPARAMS_DIR = "hparams"
 
 #: ``(file stem, TensorBoard tag, matplotlib Figure or (H, W, 3) uint8 RGB image)``
 Artifact = tuple[str, str, Any]
@@ -86,4 +90,36 @@ def write_results(run_dir: Path, results: dict[str, Any], artifacts: Sequence[Ar
                 w.add_figure(tag, obj, step)
     path = run_dir / "results.json"
     path.write_text(json.dumps(results, indent=2))
+    write_hparams(run_dir, results)
     return path
+
+
+def _hparam(value):
+    """A value the HParams plugin takes (bool, int, float, str); lists and None as their JSON text."""
+    return value if isinstance(value, bool | int | float | str) else json.dumps(value)
+
+
+def write_hparams(run_dir: Path, results: dict[str, Any]) -> None:
+    """The run's entry in TensorBoard's HParams dashboard, in ``run_dir/hparams`` (replacing an older one).
+
+    Hyperparameters: ``preset``, ``seed``, ``trials`` and every field of ``results["config"]``; metrics:
+    the other top-level numbers of ``results``, as ``hparams/<key>``. ``tensorboard --logdir`` over a sweep's
+    directory then compares its runs in one table.
+    """
+    from torch.utils.tensorboard import SummaryWriter
+    from torch.utils.tensorboard.summary import hparams as hparams_summaries
+
+    hp_dir = Path(run_dir) / HPARAMS_DIR
+    for old in hp_dir.glob("events.out.tfevents.*"):
+        old.unlink()
+    hparams = {k: _hparam(results.get(k)) for k in ("preset", "seed", "trials")}
+    hparams.update({k: _hparam(v) for k, v in (results.get("config") or {}).items()})
+    skip = {"seed", "trials"}
+    metrics = {f"hparams/{k}": float(v) for k, v in results.items()
+               if k not in skip and isinstance(v, int | float) and not isinstance(v, bool)}  # fmt: skip
+    step = int(results.get("trials") or 0)
+    with SummaryWriter(str(hp_dir)) as w:  # what SummaryWriter.add_hparams writes, without its timestamped sub-run
+        for summary in hparams_summaries(hparams, metrics):
+            w.file_writer.add_summary(summary, step)
+        for k, v in metrics.items():
+            w.add_scalar(k, v, step)

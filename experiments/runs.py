@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
@@ -22,7 +23,7 @@ from spmt_rl.agents.spmt_pilco import check_config
 
 from .presets import PRESETS, Preset, make_env
 
-__all__ = ["evaluate", "load_agents", "read_preset", "train"]
+__all__ = ["JOB_FILE", "evaluate", "load_agents", "read_preset", "train", "train_and_evaluate"]
 
 log = logging.getLogger(__name__)
 
@@ -34,15 +35,18 @@ def _preset(name: str) -> Preset:
 
 
 def train(preset: str, run_dir: Path, trials: int | None = None, seed: int = 0, progress: bool = True,
-          **overrides) -> SPMTPILCO:
+          config: Preset | None = None, **overrides) -> SPMTPILCO:
     """Train (or resume) ``preset`` in ``run_dir``.
 
     Args:
-        preset: a name of :data:`~spmt_rl.experiments.presets.PRESETS`.
+        preset: a name of :data:`~spmt_rl.experiments.presets.PRESETS`, or with ``config`` the name of that
+            experiment.
         run_dir: the run directory (created if needed).
         trials: total trials (default: the preset's), per controller for independent presets.
         seed: the run's seed.
         progress: show progress bars.
+        config: the experiment itself (e.g. a preset with any of its fields changed, as ``spmt-rl sweep``
+            composes it); default: the preset named ``preset``.
         overrides: :class:`~spmt_rl.agents.AgentConfig` fields that replace the preset's (new runs only:
             a resumed run keeps the configuration saved in its checkpoint).
 
@@ -51,9 +55,9 @@ def train(preset: str, run_dir: Path, trials: int | None = None, seed: int = 0, 
 
     Raises:
         ValueError: an unknown preset or setting, a setting out of range (checked before anything is
-            written), or ``run_dir`` holds a run of another preset, seed or overrides.
+            written), or ``run_dir`` holds a run of another preset, configuration, seed or overrides.
     """
-    p = _preset(preset)
+    p = _preset(preset) if config is None else config
     run_dir = Path(run_dir)
     trials = p.trials if trials is None else trials
     if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
@@ -82,7 +86,8 @@ def train(preset: str, run_dir: Path, trials: int | None = None, seed: int = 0, 
 
 
 def _claim(run_dir: Path, preset: str, p: Preset, seed: int, overrides: dict) -> None:
-    """Write ``preset.json`` for a new run; for an existing one, refuse another preset, seed or overrides."""
+    """Write ``preset.json`` for a new run; for an existing one, refuse another preset, configuration, seed
+    or overrides."""
     saved = run_dir / "preset.json"
     if not saved.exists():
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -94,6 +99,13 @@ def _claim(run_dir: Path, preset: str, p: Preset, seed: int, overrides: dict) ->
         diff.append(f"preset {old.get('name')!r} (now {preset!r})")
     if old.get("seed", seed) != seed:
         diff.append(f"seed {old.get('seed')} (now {seed})")
+    new = json.loads(json.dumps(asdict(p)))  # as saved: tuples become lists
+    for key in ("env_id", "trials", "independent", "env_kwargs"):
+        if key in old and old[key] != new[key]:
+            diff.append(f"{key} = {old[key]!r} (now {new[key]!r})")
+    if "agent" in old:
+        diff += [f"{k} = {old['agent'].get(k)!r} (now {v!r})" for k, v in new["agent"].items()
+                 if k != "seed" and k in old["agent"] and old["agent"][k] != v]
     before = old.get("overrides") or {}
     changed = {k: (before.get(k), v) for k, v in overrides.items() if before.get(k) != v}
     diff += [f"{k} = {a!r} (now {b!r})" for k, (a, b) in changed.items()]
@@ -135,6 +147,50 @@ def load_agents(run_dir: Path, env=None) -> list[SPMTPILCO]:
         if not (d / "checkpoint.pt").exists():
             raise FileNotFoundError(f"no checkpoint.pt in {d}")
     return [SPMTPILCO.load(d / "checkpoint.pt", env, progress=False) for d in dirs]
+
+
+#: What :func:`train_and_evaluate` writes last: a run directory with it is finished.
+JOB_FILE = "job.json"
+
+
+def train_and_evaluate(preset: str, run_dir: Path, seed: int = 0, config: Preset | None = None,
+                       rollouts: int | None = None, generalisation: bool = True,
+                       generalisation_rollouts: int | None = None, progress: bool = False) -> dict[str, Any]:
+    """One job of a sweep: train (resuming from the run's checkpoint), then evaluate by the experiment's
+    protocol, then write :data:`JOB_FILE`. A run directory that has that file is finished and is left as it is.
+
+    Args:
+        preset, run_dir, seed, config: as for :func:`train`.
+        rollouts: test rollouts per training target (arm: per block); default: 100 for the cart-pole (as
+            the paper's protocol), :data:`EVAL_ROLLOUTS` for the arm.
+        generalisation: cart-pole: also the paper's protocol (see :func:`evaluate`), with
+            ``generalisation_rollouts`` per test target (default :data:`GENERALISATION_ROLLOUTS`).
+        progress: show progress bars.
+
+    Returns:
+        The contents of :data:`JOB_FILE`: ``status`` (``"finished"``, or ``"finished earlier"`` when the run
+        was already complete), ``trials`` and the wall time of training and of evaluation (s).
+    """
+    run_dir = Path(run_dir)
+    done = run_dir / JOB_FILE
+    if done.exists():
+        job = json.loads(done.read_text())
+        log.info("%s: finished earlier (%s), nothing to do", run_dir, JOB_FILE)
+        return {**job, "status": "finished earlier"}
+    t0 = time.perf_counter()
+    agent = train(preset, run_dir, seed=seed, progress=progress, config=config)
+    t1 = time.perf_counter()
+    if rollouts is None:
+        env_id = (config or _preset(preset)).env_id
+        rollouts = EVAL_ROLLOUTS if env_id == "SPMTLynxArm-v0" else GENERALISATION_ROLLOUTS
+    evaluate(run_dir, rollouts, generalisation=generalisation,
+             generalisation_rollouts=generalisation_rollouts or GENERALISATION_ROLLOUTS)
+    job = {"status": "finished", "trials": len(agent.history), "train_s": t1 - t0,
+           "evaluate_s": time.perf_counter() - t1}
+    tmp = done.with_suffix(".tmp")
+    tmp.write_text(json.dumps(job, indent=2))
+    tmp.replace(done)  # atomic: a job killed before this line is not finished
+    return job
 
 
 #: Test rollouts per training target (arm: per block), at the paper's test targets, and the test seed.

@@ -95,6 +95,23 @@ def test_a_run_directory_of_another_preset_seed_or_setting_is_refused(tmp_path, 
         runs.train("cartpole-huge", tmp_path / "other", progress=False)
 
 
+def test_a_run_of_another_explicit_configuration_is_refused(tmp_path):
+    """``train(config=...)`` (as a sweep's job calls it) compares the whole experiment with the saved one."""
+    from dataclasses import replace
+
+    from spmt_rl.experiments.presets import PRESETS
+
+    run, tiny = tmp_path / "run", PRESETS["cartpole-tiny"]
+    runs.train("cartpole-tiny", run, progress=False, config=replace(tiny, trials=1))
+    assert runs.read_preset(run)["trials"] == 1
+    with pytest.raises(ValueError, match=r"num_basis = 10 \(now 5\)"):
+        runs.train("cartpole-tiny", run, progress=False, config=replace(tiny, agent=replace(tiny.agent, num_basis=5)))
+    with pytest.raises(ValueError, match=r"env_kwargs = \{\} \(now \{'cost_width': 0.5\}\)"):
+        runs.train("cartpole-tiny", run, progress=False, config=replace(tiny, trials=1, env_kwargs={"cost_width": 0.5}))
+    agent = runs.train("cartpole-tiny", run, progress=False, config=replace(tiny, trials=1))  # the same: resumes
+    assert len(agent.history) == 1
+
+
 def test_nothing_is_written_for_settings_that_do_not_validate(tmp_path):
     with pytest.raises(ValueError, match="policy_iters"):
         runs.train("cartpole-tiny", tmp_path / "bad", progress=False, policy_iters=0)

@@ -1,0 +1,87 @@
+"""``spmt-rl sweep``: Hydra sweeps of the tiny preset through the local and the submitit launcher, a sweep
+killed mid-way and started again, and ``spmt-rl report`` on the result."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("hydra")
+pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
+
+# fast evaluation: 2 rollouts per training target and per test target
+FAST = ["experiment=cartpole-tiny", "rollouts=2", "generalisation_rollouts=2"]
+
+
+def sweep(sweep_dir: Path, *overrides: str, check: bool = True, **popen) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "spmt_rl.experiments", "sweep", "-m", *FAST, f"hydra.sweep.dir={sweep_dir}",
+           *overrides]
+    return subprocess.run(cmd, capture_output=True, text=True, check=check, timeout=600, **popen)
+
+
+def runs(sweep_dir: Path) -> dict[str, Path]:
+    return {p.parent.name: p.parent for p in sweep_dir.glob("*/job.json")}
+
+
+def test_a_2x2_sweep_through_the_local_launcher(tmp_path):
+    sweep(tmp_path, "seed=0,1", "experiment.agent.num_basis=5,10", "hydra.launcher.n_jobs=2")
+    names = sorted(runs(tmp_path))
+    assert names == [f"cartpole-tiny-experiment.agent.num_basis={k}-seed{s}" for k in (10, 5) for s in (0, 1)]
+    for name, d in runs(tmp_path).items():
+        job = json.loads((d / "job.json").read_text())
+        assert job["status"] == "finished" and job["trials"] == 3
+        res = json.loads((d / "results.json").read_text())
+        assert res["seed"] == int(name[-1]) and res["config"]["num_basis"] == int(name.split("=")[1].split("-")[0])
+        # one torch thread and one process per job, as the sweep's config sets them
+        assert res["config"]["threads"] == 1 and res["config"]["search_workers"] == 1
+        assert (d / ".hydra" / "config.yaml").exists() and list((d / "hparams").glob("events.out.tfevents.*"))
+    # report pools by configuration: two experiments of two seeds each
+    rep = subprocess.run([sys.executable, "-m", "spmt_rl.experiments", "report", str(tmp_path)], capture_output=True,
+                         text=True, check=True, timeout=300)  # fmt: skip
+    pooled = [ln for ln in rep.stdout.splitlines() if ln.startswith("cartpole-tiny ")]
+    assert len(pooled) == 2 and all(" 0,1 " in ln for ln in pooled), rep.stdout
+    assert {"num_basis=5" in ln for ln in pooled} == {True, False}
+    assert all(ln.rstrip().split()[-2].endswith("/2") and ln.rstrip().split()[-1].endswith("/2") for ln in pooled)
+    # started again: nothing is redone
+    again = sweep(tmp_path, "seed=0,1", "experiment.agent.num_basis=5,10", "hydra.launcher.n_jobs=2")
+    assert again.stdout.count("finished earlier") + again.stderr.count("finished earlier") >= 4, again.stderr[-2000:]
+
+
+def test_a_sweep_through_submitits_local_executor(tmp_path):
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
+    sweep(tmp_path, "seed=3", "hydra/launcher=submitit_local", "hydra.launcher.timeout_min=10")
+    (name,) = runs(tmp_path)
+    assert name == "cartpole-tiny-seed3"
+    res = json.loads((tmp_path / name / "results.json").read_text())
+    assert res["seed"] == 3 and res["trials"] == 3
+
+
+def test_a_killed_sweep_started_again_skips_the_finished_job_and_resumes_the_killed_one(tmp_path):
+    args = [sys.executable, "-m", "spmt_rl.experiments", "sweep", "-m", *FAST, f"hydra.sweep.dir={tmp_path}",
+            "seed=0,1", "experiment.trials=6", "hydra.launcher.n_jobs=1"]  # one job after the other
+    first, second = (tmp_path / f"cartpole-tiny-experiment.trials=6-seed{s}" for s in (0, 1))
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 500
+        while not ((first / "job.json").exists() and (second / "checkpoint.pt").exists()):
+            assert proc.poll() is None, "the sweep ended before it could be killed"
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert not (second / "job.json").exists(), "the second job finished before the kill; make it longer"
+    finished = (first / "job.json").read_text(), (first / "checkpoint.pt").stat().st_mtime_ns
+    sweep(tmp_path, "seed=0,1", "experiment.trials=6", "hydra.launcher.n_jobs=1")
+    assert ((first / "job.json").read_text(), (first / "checkpoint.pt").stat().st_mtime_ns) == finished
+    log = (second / "sweep.log").read_text()
+    assert "resuming" in log
+    job = json.loads((second / "job.json").read_text())
+    assert job["status"] == "finished" and job["trials"] == 6
