@@ -42,12 +42,13 @@ train: install
 
 # The paper's three cart-pole experiments, SEEDS seeds each, as one sweep (`spmt-rl sweep`): as many jobs at
 # once as there are cores, one torch thread each; each job trains its run (resuming from its checkpoint),
-# then evaluates it by the paper's protocol. Started again, it redoes nothing that finished. Runs in
+# then evaluates it by the paper's protocol, seed by seed (all three experiments of a seed before the next
+# seed). Started again, it redoes nothing that finished. Runs in
 # $(SWEEP_DIR)/<experiment>-seed<S>; `make report` pools them by configuration.
 SEEDS ?= range(10)
 SWEEP_DIR ?= runs/sweep-paper
 experiments: install
-	$(VENV)/bin/spmt-rl sweep -m experiment=cartpole-exp1,cartpole-exp2,cartpole-exp3 'seed=$(SEEDS)' \
+	$(VENV)/bin/spmt-rl sweep -m 'seed=$(SEEDS)' experiment=cartpole-exp1,cartpole-exp2,cartpole-exp3 \
 		hydra.sweep.dir=$(SWEEP_DIR)
 	$(MAKE) report
 

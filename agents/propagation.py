@@ -24,9 +24,10 @@ so the angles' moments are computed once per step. ``tests/test_propagation.py``
 against the plain composition of the public transforms and against Monte Carlo.
 
 Compiled (``compile=True``): the step runs through ``torch.compile`` (forward and backward), which fuses its
-few hundred small operations into a handful of generated loops around the C++ GP kernels; on the 2-core
-machine of ``docs/results/benchmarks.md`` one ``J + dJ`` then takes 0.5-0.9x the eager time. The first
-evaluation in a process compiles (about 20-50 s per distinct set of shapes, and a C++ compiler is needed);
+few hundred small operations into a handful of generated loops around the C++ GP kernels, called from
+inductor's C++ wrapper; on the 2-core machine of ``docs/results/benchmarks.md`` one ``J + dJ`` then takes
+0.45-0.85x the eager time. The first evaluation in a process compiles (50-95 s per distinct set of shapes
+with an empty inductor cache, 15-35 s from the cache; a C++ compiler is needed);
 the support size ``N`` is marked dynamic, so one compilation serves every dynamics model of a run and the
 generated code does not depend on which ``N`` came first (a resumed run computes as the original). The
 compiled step agrees with the eager one to rounding (fusion reorders sums), not bitwise. Where compiling

@@ -85,8 +85,9 @@ class AgentConfig:
         threads: torch threads per process, set when :meth:`SPMTPILCO.learn` starts (None: leave torch's
             setting). Saved with the configuration, so a resumed run computes as the original did.
         compile: run the policy search's propagation steps through ``torch.compile``
-            (:class:`~spmt_rl.agents.propagation.Propagator`): about 0.5-0.9x the time per evaluation
-            after a one-off compilation of 20-50 s per process; needs a C++ compiler (without one, a
+            (:class:`~spmt_rl.agents.propagation.Propagator`): about 0.45-0.85x the time per evaluation
+            after a one-off compilation per process (50-95 s, 15-35 s from inductor's cache on disk);
+            needs a C++ compiler (without one, a
             warning and the eager step). It changes the objective at rounding level, so it is part of
             the configuration. Predictions outside the search stay eager.
         extra: free-form notes carried with the run (not used by the agent).

@@ -65,8 +65,8 @@ _CARTPOLE_SEARCH = dict(policy_iters=150, policy_restarts=1)
 # and a search ends once it improved its objective by less than 1e-4 (relative) over 10 iterations (past
 # the first trials the warm-started search gains 0.05-0.2 % in all its 150 iterations). See docs/history.md.
 _FIVE_TARGET_SEARCH = dict(_CARTPOLE_SEARCH, restart_trials=4, policy_stall_rtol=1e-4)
-# The search's propagation steps through torch.compile: 0.5-0.9x the time per evaluation, after a
-# compilation of 20-50 s per process (docs/results/benchmarks.md).
+# The search's propagation steps through torch.compile: 0.45-0.85x the time per evaluation, after a
+# compilation per process of 50-95 s (15-35 s from inductor's cache) (docs/results/benchmarks.md).
 _COMPILED = dict(compile=True)
 # Each policy search shared by two processes of one thread (two cores), the training targets split
 # between them (a single-target controller, Exp. 3, has nothing to split and runs in one process).
