@@ -1,13 +1,13 @@
 """The cart-pole results beside the paper's numbers: one row per run, and runs pooled over seeds.
 
-Runs are grouped into experiments by their preset and every agent setting off the defaults (seeds
-excluded), so runs of one preset made with different settings are different experiments.
+Runs are grouped into experiments by their preset and every agent setting that differs from the preset's
+(seeds excluded), so runs of one preset made with different settings are different experiments.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import MISSING, fields
+from dataclasses import MISSING, asdict, fields
 from typing import Any
 
 import numpy as np
@@ -40,14 +40,21 @@ _SETTINGS_OF_THE_PRESET = ("training_targets", "target_cov", "seed", "horizon", 
 
 
 def _group_key(row: dict[str, Any]) -> str:
-    """The experiment a run belongs to: its preset plus every agent setting off the defaults (seed excluded).
+    """The experiment a run belongs to: its preset plus every agent setting that differs from that preset's
+    (from the agent's defaults for a name that is not a preset); seeds excluded.
 
-    Runs of one preset made with different settings (e.g. ``--policy-restarts``) are different experiments.
+    Runs of one preset made with different settings (e.g. ``--policy-restarts``, or a sweep's one process
+    per job) are different experiments.
     """
+    from .presets import PRESETS
+
     name = str(row.get("preset") or row.get("name", ""))
     config = row.get("config") or {}
-    defaults = {f.name: f.default for f in fields(AgentConfig) if f.default is not MISSING}
-    off = {k: v for k, v in config.items() if k not in _SETTINGS_OF_THE_PRESET and defaults.get(k, None) != v}
+    if name in PRESETS:
+        base = asdict(PRESETS[name].agent)
+    else:
+        base = {f.name: f.default for f in fields(AgentConfig) if f.default is not MISSING}
+    off = {k: v for k, v in config.items() if k not in _SETTINGS_OF_THE_PRESET and base.get(k, None) != v}
     return name + "".join(f" {k}={v}" for k, v in sorted(off.items()))
 
 

@@ -93,7 +93,7 @@ def results_row(preset, seed, covered, curve, **config):
     """A run's ``results.json`` as the report reads it, at five test targets ``-1.5, -1, 0, 1, 1.5``."""
     tt = [-1.5, -1.0, 0.0, 1.0, 1.5]
     return {
-        "name": f"{preset}-seed{seed}", "preset": preset, "seed": seed, "config": {"policy_iters": 50, **config},
+        "name": f"{preset}-seed{seed}", "preset": preset, "seed": seed, "config": {"policy_iters": 150, **config},
         "expected_at_-0.5": 0.2 + seed, "incurred_at_-0.5": 0.1 * seed, "mean_cost_covered": covered,
         "mean_cost_between": covered + 0.01, "max_cost_covered": max(curve[1:4]),
         "generalisation": {"targets": tt, "mean_cost_per_step": curve},

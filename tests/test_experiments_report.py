@@ -36,10 +36,13 @@ def test_aggregate_seeds_pools_each_experiment_over_its_seeds():
         results_row("cartpole-exp1", 0, 0.30, [0.9, 0.25, 0.35, 0.30, 0.9]),
         results_row("cartpole-exp3", 0, 0.50, [0.9, 0.5, 0.5, 0.5, 0.9]),
         results_row("cartpole-exp1", 1, 0.20, [0.9, 0.35, 0.25, 0.20, 0.1]),
-        results_row("cartpole-exp1", 2, 0.40, [0.9, 0.30, 0.30, 0.40, 0.2], policy_restarts=1),  # another experiment
+        results_row("cartpole-exp1", 2, 0.40, [0.9, 0.30, 0.30, 0.40, 0.2], policy_restarts=3),  # another experiment
+        results_row("other", 0, 0.40, [0.9, 0.30, 0.30, 0.40, 0.2]),  # not a preset: off the agent's defaults
     ]
     groups = aggregate_seeds(rows)
-    assert [g["group"] for g in groups] == ["cartpole-exp1", "cartpole-exp3", "cartpole-exp1 policy_restarts=1"]
+    # labelled by the settings that differ from the preset's own (cartpole-exp1 runs 150 iterations)
+    assert [g["group"] for g in groups] == ["cartpole-exp1", "cartpole-exp3", "cartpole-exp1 policy_restarts=3",
+                                            "other policy_iters=150"]
     g = groups[0]
     assert g["seeds"] == [0, 1] and g["n"] == 2
     assert g["mean_cost_covered_mean"] == pytest.approx(0.25)
