@@ -173,10 +173,10 @@ def _pooled_table(groups: Sequence[dict[str, Any]]) -> str:
         k = g.get("meets", {}).get(label)
         return "-" if k is None else f"{k}/{g['n']}"
 
-    header = ("experiment", "seeds", "covered", "worst covered target", "between", "incurred@-0.5",
+    header = ("experiment", "seeds", "n", "covered", "worst covered target", "between", "incurred@-0.5",
               *(label for label, _, _ in CRITERIA))
     lines = [
-        (g["group"], ",".join(str(s) for s in g["seeds"]), span(g, "mean_cost_covered"),
+        (g["group"], ",".join(str(s) for s in g["seeds"]), str(g["n"]), span(g, "mean_cost_covered"),
          "-" if g.get("max_seed_mean_covered") is None else f"{g['max_seed_mean_covered']:.4f}",
          span(g, "mean_cost_between"), span(g, "incurred_at_-0.5"), *(meets(g, label) for label, _, _ in CRITERIA))
         for g in groups
