@@ -30,6 +30,14 @@ def runs(sweep_dir: Path) -> dict[str, Path]:
     return {p.parent.name: p.parent for p in sweep_dir.glob("*/job.json")}
 
 
+def hparams_tags(run: Path) -> set[str]:
+    """The summary tags of a run's one HParams entry (``run/hparams``)."""
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+
+    (events,) = (run / "hparams").glob("events.out.tfevents.*")
+    return {v.tag for ev in EventFileLoader(str(events)).Load() for v in ev.summary.value}
+
+
 def test_a_2x2_sweep_through_the_local_launcher(tmp_path):
     sweep(tmp_path, "seed=0,1", "experiment.agent.num_basis=5,10", "hydra.launcher.n_jobs=2")
     names = sorted(runs(tmp_path))
@@ -41,7 +49,8 @@ def test_a_2x2_sweep_through_the_local_launcher(tmp_path):
         assert res["seed"] == int(name[-1]) and res["config"]["num_basis"] == int(name.split("=")[1].split("-")[0])
         # one torch thread and one process per job, as the sweep's config sets them
         assert res["config"]["threads"] == 1 and res["config"]["search_workers"] == 1
-        assert (d / ".hydra" / "config.yaml").exists() and list((d / "hparams").glob("events.out.tfevents.*"))
+        assert (d / ".hydra" / "config.yaml").exists()
+        assert hparams_tags(d) >= {"_hparams_/experiment", "_hparams_/session_start_info", "hparams/mean_cost_covered"}
     # report pools by configuration: two experiments of two seeds each
     rep = subprocess.run([sys.executable, "-m", "spmt_rl.experiments", "report", str(tmp_path)], capture_output=True,
                          text=True, check=True, timeout=300)  # fmt: skip
