@@ -204,10 +204,12 @@ class Propagator:
         S_next = S + Vd + C + C.mT
         return (m + Md, 0.5 * (S_next + S_next.mT)) + out
 
-    def _step_fn(self):
-        """The step :meth:`__call__` runs: :meth:`step`, or with ``compile`` the process's compiled one
-        (:func:`_compiled_step`; the eager one where compiling is unavailable)."""
-        fn = _compiled_step() if self.compile else None
+    def _step_fn(self, batch: int):
+        """The step :meth:`__call__` runs for ``batch`` targets: :meth:`step`, or with ``compile`` the process's
+        compiled one (:func:`_compiled_step`; the eager one where compiling is unavailable). A single target
+        runs eagerly: the compiled step's gradient is wrong for a batch of one (32 % off at N = 200, RBF
+        policy, torch 2.13.0; found, not yet explained), while its value agrees."""
+        fn = _compiled_step() if self.compile and batch > 1 else None
         return self.step if fn is None else functools.partial(fn, self)
 
     def cost_centre(self, target_states: Tensor) -> Tensor:
@@ -228,7 +230,7 @@ class Propagator:
         S = _as_f64(start_cov, self.device).expand(B, D, D)
         centre = self.cost_centre(xi)
         pol = self.policy.moments_fn()
-        step = self._step_fn()
+        step = self._step_fn(B)
         means, covs, ecs, vcs = [m], [S], [], []
         # more compiled variants (target counts, policies) than dynamo's default limit of 8 per function; set
         # once per prediction, since entering the patch costs about 0.1 ms

@@ -100,6 +100,17 @@ def test_compiled_propagation_equals_eager(ext, cartpole_gp, cartpole_gp_small):
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 2
 
 
+def test_a_single_target_runs_the_eager_step(ext, cartpole_gp):
+    """One target: the compiled propagator runs the eager step (the compiled step's gradient is wrong for a
+    batch of one), so values and gradient are the eager ones bit for bit."""
+    policy = _affine(0)
+    ref, gref = _run(Propagator(SPEC, policy, cartpole_gp.factors(), XI, 4), policy, taus=(0.3,))
+    got, ggot = _run(Propagator(SPEC, policy, cartpole_gp.factors(), XI, 4, compile=True), policy, taus=(0.3,))
+    assert torch.equal(got.cost_means, ref.cost_means)
+    for a, b in zip(ggot, gref, strict=True):
+        assert torch.equal(a, b)
+
+
 def test_failed_compilation_falls_back_to_the_eager_step(cartpole_gp, monkeypatch, caplog):
     """A compiler that fails (here: a broken backend) gives one warning and the eager results."""
     from spmt_rl.agents import propagation as P

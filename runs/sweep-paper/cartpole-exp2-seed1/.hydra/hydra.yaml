@@ -124,14 +124,14 @@ hydra:
     - hydra.sweep.dir=runs/sweep-paper
     - hydra.mode=MULTIRUN
     task:
-    - seed=0
-    - experiment=cartpole-exp3
+    - seed=1
+    - experiment=cartpole-exp2
   job:
     name: sweep
     chdir: false
     override_dirname: ''
-    id: sweep_2
-    num: 2
+    id: sweep_4
+    num: 4
     config_name: spmt_rl_sweep
     env_set: {}
     env_copy: []
@@ -160,9 +160,9 @@ hydra:
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /work/main/runs/sweep-paper/cartpole-exp3-seed0
+    output_dir: /work/main/runs/sweep-paper/cartpole-exp2-seed1
     choices:
-      experiment: cartpole-exp3
+      experiment: cartpole-exp2
       hydra/env: default
       hydra/callbacks: null
       hydra/job_logging: default

@@ -30,11 +30,11 @@ experiment:
     horizon: null
     seed: 0
     policy_iters: 150
-    policy_stall_rtol: null
+    policy_stall_rtol: 0.0001
     policy_stall_iters: 10
     policy_restarts: 1
     restart_noise: 0.1
-    restart_trials: null
+    restart_trials: 4
     gp_iters: 100
     target_selection: utility
     sparse_threshold: 300
@@ -44,12 +44,11 @@ experiment:
     threads: 1
     compile: true
     extra: {}
-  trials: 10
-  independent: true
+  trials: 20
+  independent: false
   env_kwargs: {}
-  description: 'Experiment 3: five independent single-target controllers, 10 trials
-    each'
-seed: 0
+  description: 'Experiment 2: five targets, Xi = 0, 20 trials'
+seed: 1
 rollouts: null
 generalisation: true
 generalisation_rollouts: 100

@@ -1,2 +1,0 @@
-- seed=0
-- experiment=cartpole-exp3
