@@ -11,7 +11,6 @@ vectorised environment, so both give the same numbers for the same seeds and act
 
 from __future__ import annotations
 
-import math
 import reprlib
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
@@ -25,6 +24,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from spmt_rl.envs import _checks as check
 from spmt_rl.registration import ENVIRONMENTS
 from spmt_rl.spec import GoalEnvSpec
 
@@ -48,74 +48,6 @@ STATE_NAMES = ("x", "x_dot", "theta_dot", "theta")
 #: that ``check_env`` does not warn, and so large that it never binds.
 _UNBOUNDED = np.finfo(np.float64).max
 _X, _XDOT, _THDOT, _TH = range(4)
-
-
-# ----------------------------------------------------------------------------- argument checks
-def _contains_bool(value) -> bool:
-    """Whether ``value`` is a bool or a (nested) list/tuple holding one (numpy would turn it into 1.0)."""
-    return isinstance(value, bool | np.bool_) or (
-        isinstance(value, list | tuple) and any(_contains_bool(v) for v in value)
-    )
-
-
-def _kind(value, arr: np.ndarray) -> str:
-    """What a rejected non-real value is, for a message: a bool or its dtype."""
-    return "booleans are not numbers here" if _contains_bool(value) or arr.dtype.kind == "b" else f"dtype {arr.dtype}"
-
-
-def _real(name: str, value, accepted: str, ok=lambda v: True):
-    """Return ``value`` if it is a real number (not a bool) that is finite and satisfies ``ok``.
-
-    ``TypeError`` for any other type, ``ValueError`` otherwise; both name ``name``, show the value and say
-    what is ``accepted``. A 0-d numeric array counts as its number.
-    """
-    v = value.item() if isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "iuf" else value
-    if isinstance(v, bool | np.bool_) or not isinstance(v, int | float | np.integer | np.floating):
-        raise TypeError(f"{name} must be {accepted}, got {reprlib.repr(value)} of type {type(value).__name__}")
-    try:
-        finite = math.isfinite(v)
-    except OverflowError:  # an int beyond the float range
-        finite = False
-    if not (finite and ok(v)):
-        raise ValueError(f"{name} must be {accepted}, got {reprlib.repr(value)}")
-    return value
-
-
-def _count(name: str, value, accepted: str, ok=lambda v: True) -> int:
-    """``value`` as an ``int`` if it is an integer (not a bool) satisfying ``ok``; else TypeError/ValueError."""
-    if isinstance(value, bool | np.bool_) or not isinstance(value, int | np.integer):
-        raise TypeError(f"{name} must be {accepted}, got {reprlib.repr(value)} of type {type(value).__name__}")
-    if not ok(value):
-        raise ValueError(f"{name} must be {accepted}, got {value!r}")
-    return int(value)
-
-
-def _check_render_mode(render_mode, modes) -> None:
-    if render_mode is None:
-        return
-    if not isinstance(render_mode, str):
-        raise TypeError(f"render_mode must be one of {modes} or None, got {reprlib.repr(render_mode)}")
-    if render_mode not in modes:
-        raise ValueError(f"render_mode must be one of {modes} or None, got {render_mode!r}")
-
-
-def _check_seed(seed, name: str = "seed") -> int | None:
-    """A reset seed: ``None`` or an integer >= 0 (numpy integers are accepted and made ``int``)."""
-    if seed is None:
-        return None
-    return _count(name, seed, "None or an integer >= 0", lambda v: v >= 0)
-
-
-def _check_options(options, known: tuple[str, ...]) -> dict[str, Any]:
-    """Reset options: ``None`` or a mapping whose keys are all in ``known``; returned as a dict."""
-    if options is None:
-        return {}
-    if not isinstance(options, Mapping):
-        raise TypeError(f"options must be a dict with keys from {list(known)} or None, got {reprlib.repr(options)}")
-    unknown = sorted((k for k in options if k not in known), key=repr)
-    if unknown:
-        raise ValueError(f"options: unknown reset option(s) {unknown}; known: {list(known)}")
-    return dict(options)
 
 
 #: field of :class:`CartPoleParams` -> (what is accepted, the test)
@@ -158,7 +90,7 @@ class CartPoleParams:
     def __post_init__(self) -> None:
         for f in fields(self):
             accepted, ok = _PARAM_RANGES[f.name]
-            _real(f"CartPoleParams.{f.name}", getattr(self, f.name), accepted, ok)
+            check.real(f"CartPoleParams.{f.name}", getattr(self, f.name), accepted, ok)
 
 
 def cartpole_derivatives(state: np.ndarray, force: np.ndarray, p: CartPoleParams) -> np.ndarray:
@@ -259,9 +191,9 @@ def _check_action(action, batch: tuple[int, ...]) -> np.ndarray:
         arr = np.asarray(action)
     except (TypeError, ValueError):  # e.g. a ragged nested list
         raise ValueError(f"action must be real numbers of shape {shape}, got {reprlib.repr(action)}") from None
-    if arr.dtype.kind not in "iuf" or _contains_bool(action):
+    if arr.dtype.kind not in "iuf" or check.contains_bool(action):
         raise TypeError(
-            f"action must be real numbers (shape {shape}), got {reprlib.repr(action)} ({_kind(action, arr)})"
+            f"action must be real numbers (shape {shape}), got {reprlib.repr(action)} ({check.kind(action, arr)})"
         )
     if arr.shape != shape:
         raise ValueError(f"action must have shape {shape}, got {arr.shape}")
@@ -287,8 +219,8 @@ class _GoalCartPoleMixin:
     def _setup(self, params, cost_width, obs_noise_std):
         if not isinstance(params, CartPoleParams):
             raise TypeError(f"params must be a CartPoleParams, got {reprlib.repr(params)}")
-        _real("obs_noise_std", obs_noise_std, "a finite number >= 0 (the observation noise std)", lambda v: v >= 0)
-        _real("cost_width", cost_width, "a finite number > 0 (m)", lambda v: v > 0)
+        check.real("obs_noise_std", obs_noise_std, "a finite number >= 0 (the observation noise std)", lambda v: v >= 0)
+        check.real("cost_width", cost_width, "a finite number > 0 (m)", lambda v: v > 0)
         self.params = params
         self.cost_width = float(cost_width)
         self.obs_noise_std = float(obs_noise_std)
@@ -426,7 +358,7 @@ class SPMTCartPoleEnv(_GoalCartPoleMixin, gym.Env):
         cost_width: float = 0.25,
         params: CartPoleParams = CartPoleParams(),
     ):
-        _check_render_mode(render_mode, self.metadata["render_modes"])
+        check.choice("render_mode", render_mode, self.metadata["render_modes"], allow_none=True)
         self._setup(params, cost_width, obs_noise_std)
         self.observation_space = self._single_observation_space
         self.action_space = self._single_action_space
@@ -436,8 +368,8 @@ class SPMTCartPoleEnv(_GoalCartPoleMixin, gym.Env):
         self._window = None
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        seed = _check_seed(seed)
-        options = _check_options(options, ("target",))
+        seed = check.seed(seed)
+        options = check.options(options, ("target",))
         target = None if options.get("target") is None else self.goal_spec.check_target(options["target"])
         super().reset(seed=seed)
         if target is not None:
@@ -531,10 +463,10 @@ class SPMTCartPoleVectorEnv(_GoalCartPoleMixin, VectorEnv):
         cost_width: float = 0.25,
         params: CartPoleParams = CartPoleParams(),
     ):
-        num_envs = _count("num_envs", num_envs, "an integer >= 1", lambda v: v >= 1)
+        num_envs = check.count("num_envs", num_envs, "an integer >= 1", lambda v: v >= 1)
         if max_episode_steps is not None:
-            _count("max_episode_steps", max_episode_steps, "an integer >= 1 or None", lambda v: v >= 1)
-        _check_render_mode(render_mode, self.metadata["render_modes"])
+            check.count("max_episode_steps", max_episode_steps, "an integer >= 1 or None", lambda v: v >= 1)
+        check.choice("render_mode", render_mode, self.metadata["render_modes"], allow_none=True)
         self._setup(params, cost_width, obs_noise_std)
         self.num_envs = int(num_envs)
         if max_episode_steps is None:  # the registered time limit
@@ -554,7 +486,7 @@ class SPMTCartPoleVectorEnv(_GoalCartPoleMixin, VectorEnv):
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
         seeds = self._check_seeds(seed)
-        options = _check_options(options, ("target",))
+        options = check.options(options, ("target",))
         target = options.get("target")
         t = None if target is None else self._check_targets(target)
         # self.np_random is used only to seed unseeded sub-environments
@@ -583,7 +515,7 @@ class SPMTCartPoleVectorEnv(_GoalCartPoleMixin, VectorEnv):
         if seed is None:
             return None
         if isinstance(seed, int | np.integer | bool | np.bool_):
-            s = _check_seed(seed)
+            s = check.seed(seed)
             return [s + i for i in range(self.num_envs)]
         if (
             isinstance(seed, str | bytes | Mapping)
@@ -596,7 +528,7 @@ class SPMTCartPoleVectorEnv(_GoalCartPoleMixin, VectorEnv):
             )
         if len(seed) != self.num_envs:
             raise ValueError(f"seed: need one seed per sub-environment ({self.num_envs}), got {len(seed)}")
-        return [_check_seed(s, f"seed[{i}]") for i, s in enumerate(seed)]
+        return [check.seed(s, f"seed[{i}]") for i, s in enumerate(seed)]
 
     def _check_targets(self, target) -> np.ndarray:
         """The ``(num_envs,)`` float64 targets of ``reset(options={"target": ...})``."""
@@ -605,8 +537,8 @@ class SPMTCartPoleVectorEnv(_GoalCartPoleMixin, VectorEnv):
             raw = np.asarray(target)
         except (TypeError, ValueError):
             raise ValueError(f"target must be a number or {n} numbers, got {reprlib.repr(target)}") from None
-        if raw.dtype.kind not in "iuf" or _contains_bool(target):
-            raise TypeError(f"target must be real numbers, got {reprlib.repr(target)} ({_kind(target, raw)})")
+        if raw.dtype.kind not in "iuf" or check.contains_bool(target):
+            raise TypeError(f"target must be real numbers, got {reprlib.repr(target)} ({check.kind(target, raw)})")
         if raw.shape not in ((), (1,), (n,), (n, 1)):
             raise ValueError(
                 f"target must be a scalar or have shape (1,), ({n},) or ({n}, 1) (one per sub-environment), "

@@ -63,15 +63,14 @@ through the tower; the start spread is the paper's (95 % within a sphere of radi
 from __future__ import annotations
 
 import functools
-import math
 import reprlib
-from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from spmt_rl.envs import _checks as check
 from spmt_rl.envs import lynx_kinematics as kin
 from spmt_rl.envs.lynx_grip import FINGER_CLOSED, Grip
 from spmt_rl.envs.lynx_scene import BLOCK_COLOURS, LynxScene
@@ -103,67 +102,16 @@ def tower_goal_rule(target: np.ndarray, tower_position: tuple[float, float], max
 
 
 # ----------------------------------------------------------------------------- argument checks
-def _contains_bool(value) -> bool:
-    """Whether ``value`` is a bool or a (nested) list/tuple holding one (numpy would turn it into 1.0)."""
-    return isinstance(value, bool | np.bool_) or (
-        isinstance(value, list | tuple) and any(_contains_bool(v) for v in value)
-    )
-
-
-def _kind(value, arr: np.ndarray) -> str:
-    """What a rejected non-real value is, for a message: a bool or its dtype."""
-    return "booleans are not numbers here" if _contains_bool(value) or arr.dtype.kind == "b" else f"dtype {arr.dtype}"
-
-
-def _real(name: str, value, accepted: str, ok=lambda v: True):
-    """Return ``value`` if it is a finite real number (not a bool) with ``ok(value)``; else TypeError/ValueError."""
-    v = value.item() if isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "iuf" else value
-    if isinstance(v, bool | np.bool_) or not isinstance(v, int | float | np.integer | np.floating):
-        raise TypeError(f"{name} must be {accepted}, got {reprlib.repr(value)} of type {type(value).__name__}")
-    try:
-        finite = math.isfinite(v)
-    except OverflowError:  # an int beyond the float range
-        finite = False
-    if not (finite and ok(v)):
-        raise ValueError(f"{name} must be {accepted}, got {reprlib.repr(value)}")
-    return value
-
-
-def _count(name: str, value, accepted: str, ok=lambda v: True) -> int:
-    """``value`` as an ``int`` if it is an integer (not a bool) with ``ok(value)``; else TypeError/ValueError."""
-    if isinstance(value, bool | np.bool_) or not isinstance(value, int | np.integer):
-        raise TypeError(f"{name} must be {accepted}, got {reprlib.repr(value)} of type {type(value).__name__}")
-    if not ok(value):
-        raise ValueError(f"{name} must be {accepted}, got {value!r}")
-    return int(value)
-
-
-def _flag(name: str, value) -> bool:
-    """A switch: ``True`` or ``False`` (a numpy bool too); anything else is a ``TypeError``."""
-    if not isinstance(value, bool | np.bool_):
-        raise TypeError(f"{name} must be True or False, got {reprlib.repr(value)} of type {type(value).__name__}")
-    return bool(value)
-
-
-def _choice(name: str, value, choices: tuple, allow_none: bool = False) -> None:
-    """``value`` must be one of the strings ``choices`` (or ``None`` where allowed)."""
-    if value is None and allow_none:
-        return
-    accepted = f"one of {list(choices)}" + (" or None" if allow_none else "")
-    if not isinstance(value, str):
-        raise TypeError(f"{name} must be {accepted}, got {reprlib.repr(value)}")
-    if value not in choices:
-        raise ValueError(f"{name} must be {accepted}, got {value!r}")
-
-
 def _point(name: str, value, n: int, accepted: str) -> np.ndarray:
     """``n`` finite real numbers as a float64 `(n,)` array (any shape with ``n`` elements)."""
     try:
         raw = np.asarray(value)
     except (TypeError, ValueError):  # e.g. a ragged nested list
         raise ValueError(f"{name} must be {accepted}, got {reprlib.repr(value)}") from None
-    if raw.dtype.kind not in "iuf" or _contains_bool(value):
-        raise TypeError(f"{name} must be {accepted} (real numbers), got {reprlib.repr(value)} ({_kind(value, raw)})")
+    if raw.dtype.kind not in "iuf" or check.contains_bool(value):
+        raise TypeError(
+            f"{name} must be {accepted} (real numbers), got {reprlib.repr(value)} ({check.kind(value, raw)})"
+        )
     if raw.size != n:
         raise ValueError(f"{name} must be {accepted}, got {raw.size} number(s): {reprlib.repr(value)}")
     arr = np.array(value, dtype=np.float64).reshape(n)  # a copy: the caller's array may change
@@ -268,17 +216,17 @@ class SPMTLynxArmEnv(gym.Env):
         tower_position=(0.15, -0.06),
         start_position=(0.10, 0.08, 0.27),
     ):
-        _choice("render_mode", render_mode, tuple(self.metadata["render_modes"]), allow_none=True)
-        _choice("renderer", renderer, ("tiny", "egl", "auto"))
+        check.choice("render_mode", render_mode, tuple(self.metadata["render_modes"]), allow_none=True)
+        check.choice("renderer", renderer, ("tiny", "egl", "auto"))
         if release_time is not None:
-            _real("release_time", release_time, "a finite number > 0 (s) or None (never release)", lambda v: v > 0)
-        _real("settle_time", settle_time, "a finite number >= 0 (s)", lambda v: v >= 0)
-        _real("move_duration", move_duration, f"a number in (0, {self.DT}] (s)", lambda v: 0 < v <= self.DT)
-        _flag("servo_noise", servo_noise)
-        _flag("depth_noise", depth_noise)
-        _real("cost_width", cost_width, "a finite number > 0 (m)", lambda v: v > 0)
+            check.real("release_time", release_time, "a finite number > 0 (s) or None (never release)", lambda v: v > 0)
+        check.real("settle_time", settle_time, "a finite number >= 0 (s)", lambda v: v >= 0)
+        check.real("move_duration", move_duration, f"a number in (0, {self.DT}] (s)", lambda v: 0 < v <= self.DT)
+        check.flag("servo_noise", servo_noise)
+        check.flag("depth_noise", depth_noise)
+        check.real("cost_width", cost_width, "a finite number > 0 (m)", lambda v: v > 0)
         n_max = len(BLOCK_COLOURS) - 1
-        _count("max_blocks", max_blocks, f"an integer in [1, {n_max}]", lambda v: 1 <= v <= n_max)
+        check.count("max_blocks", max_blocks, f"an integer in [1, {n_max}]", lambda v: 1 <= v <= n_max)
         tower_position = _point("tower_position", tower_position, 2, "2 numbers (x, y) in m")
         start_position = _point("start_position", start_position, 3, "3 numbers (x, y, z) in m")
         if not start_position[2] >= B / 2:
@@ -452,22 +400,13 @@ class SPMTLynxArmEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if self._client is None:
             raise RuntimeError("the environment is closed")
-        if seed is not None:
-            seed = _count("seed", seed, "None or an integer >= 0", lambda v: v >= 0)
-        if options is None:
-            options = {}
-        elif not isinstance(options, Mapping):
-            raise TypeError(
-                f"options must be a dict with keys 'n_blocks', 'target' or None, got {reprlib.repr(options)}"
-            )
-        unknown = sorted((key for key in options if key not in ("n_blocks", "target")), key=repr)
-        if unknown:
-            raise ValueError(f"options: unknown reset option(s) {unknown}; known: ['n_blocks', 'target']")
+        seed = check.seed(seed)
+        options = check.options(options, ("n_blocks", "target"))
         k = options.get("n_blocks")
         if k is not None:
             n = self.max_blocks
             accepted = f"an integer in [1, {n}] (the tower height; the gripper holds block n_blocks + 1)"
-            k = _count("n_blocks", k, accepted, lambda v: 1 <= v <= n)
+            k = check.count("n_blocks", k, accepted, lambda v: 1 <= v <= n)
         if options.get("target") is not None:  # the learners' convention: a goal position selects the tower
             k_t = self._n_blocks_for_target(options["target"])
             if k is not None and k != k_t:
@@ -508,10 +447,10 @@ class SPMTLynxArmEnv(gym.Env):
             raw = np.asarray(action)
         except (TypeError, ValueError):  # e.g. a ragged nested list
             raise ValueError(f"action must be a numeric array of shape (4,), got {reprlib.repr(action)}") from None
-        if raw.dtype.kind not in "iuf" or _contains_bool(action):
+        if raw.dtype.kind not in "iuf" or check.contains_bool(action):
             raise TypeError(
                 f"action must be a numeric array of shape (4,) (real numbers), got {reprlib.repr(action)} "
-                f"({_kind(action, raw)})"
+                f"({check.kind(action, raw)})"
             )
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (4,):
