@@ -204,12 +204,10 @@ class Propagator:
         S_next = S + Vd + C + C.mT
         return (m + Md, 0.5 * (S_next + S_next.mT)) + out
 
-    def _step_fn(self, batch: int):
-        """The step :meth:`__call__` runs for ``batch`` targets: :meth:`step`, or with ``compile`` the process's
-        compiled one (:func:`_compiled_step`; the eager one where compiling is unavailable). A single target
-        runs eagerly: the compiled step's gradient is wrong for a batch of one (32 % off at N = 200, RBF
-        policy, torch 2.13.0; found, not yet explained), while its value agrees."""
-        fn = _compiled_step() if self.compile and batch > 1 else None
+    def _step_fn(self):
+        """The step :meth:`__call__` runs: :meth:`step`, or with ``compile`` the process's compiled one
+        (:func:`_compiled_step`; the eager one where compiling is unavailable)."""
+        fn = _compiled_step() if self.compile else None
         return self.step if fn is None else functools.partial(fn, self)
 
     def cost_centre(self, target_states: Tensor) -> Tensor:
@@ -230,12 +228,9 @@ class Propagator:
         S = _as_f64(start_cov, self.device).expand(B, D, D)
         centre = self.cost_centre(xi)
         pol = self.policy.moments_fn()
-        step = self._step_fn(B)
+        step = self._step_fn()
         means, covs, ecs, vcs = [m], [S], [], []
-        # more compiled variants (target counts, policies) than dynamo's default limit of 8 per function; set
-        # once per prediction, since entering the patch costs about 0.1 ms
-        limit = torch._dynamo.config.patch(recompile_limit=64) if self.compile else contextlib.nullcontext()
-        with limit:
+        with _compile_settings() if self.compile else contextlib.nullcontext():
             for t in range(self.horizon):
                 if t == 0:
                     m, S = step(m, S, xi, pol)
@@ -265,6 +260,33 @@ class _NoShimNotice(logging.Filter):
 
     def filter(self, record: logging.LogRecord) -> bool:
         return "missing a c-shim implementation" not in str(record.msg)
+
+
+@contextlib.contextmanager
+def _compile_settings():
+    """The settings a prediction runs the compiled step under (entered once per prediction: about 0.1 ms).
+
+    * More compiled variants (target counts, policies) than dynamo's default limit of 8 per function.
+    * No donated buffers: AOTAutograd lets the compiled backward write into the memory of the tensors the
+      forward saved for it, and checks that they alias no input or output, but not that they alias each
+      other. The step saves several views of one buffer (the rows of the contraction's products), so
+      with donation two gradients were written over each other and over products still to be read: with
+      one target and an RBF policy every gradient was wrong (torch 2.13.0; ``tests/test_compile.py``).
+      The backward then allocates its gradients, a few kilobytes per step. Inductor's on-disk cache does
+      not key its code on donation, so a cache key tag keeps code compiled with donation from being
+      served (the step's backward compiles with its forward, inside these settings: it saves the support
+      size, a symbol).
+    """
+    with (
+        torch._dynamo.config.patch(recompile_limit=64),
+        torch._functorch.config.patch(donated_buffer=False),
+        torch.compiler.config.patch(cache_key_tag=_CACHE_KEY_TAG),
+    ):
+        yield
+
+
+_CACHE_KEY_TAG = "spmt_rl.propagation:no-donated-buffers"
+
 
 
 @functools.cache

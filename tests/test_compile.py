@@ -100,15 +100,21 @@ def test_compiled_propagation_equals_eager(ext, cartpole_gp, cartpole_gp_small):
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 2
 
 
-def test_a_single_target_runs_the_eager_step(ext, cartpole_gp):
-    """One target: the compiled propagator runs the eager step (the compiled step's gradient is wrong for a
-    batch of one), so values and gradient are the eager ones bit for bit."""
-    policy = _affine(0)
+@pytest.mark.parametrize("policy_kind", ["affine", "rbf"])
+def test_a_single_target_compiles_to_the_eager_gradient(ext, cartpole_gp, policy_kind):
+    """One target, both policies: the compiled step's trajectory and gradient agree with the eager ones.
+
+    With one target the compiled backward saves several views of one buffer (the contraction's products);
+    the propagator turns off AOTAutograd's buffer donation, which let the backward write gradients into
+    those views' shared memory: with an RBF policy the gradient was off by a third of its norm."""
+    torch._dynamo.reset()  # compile anew: a graph cached earlier in this process may predate the setting
+    policy = _affine(0) if policy_kind == "affine" else helpers.rbf_policy(num_basis=20, seed=0)
     ref, gref = _run(Propagator(SPEC, policy, cartpole_gp.factors(), XI, 4), policy, taus=(0.3,))
     got, ggot = _run(Propagator(SPEC, policy, cartpole_gp.factors(), XI, 4, compile=True), policy, taus=(0.3,))
-    assert torch.equal(got.cost_means, ref.cost_means)
+    torch.testing.assert_close(got.means, ref.means, rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(got.cost_means, ref.cost_means, rtol=1e-6, atol=1e-7)
     for a, b in zip(ggot, gref, strict=True):
-        assert torch.equal(a, b)
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
 
 
 def test_failed_compilation_falls_back_to_the_eager_step(cartpole_gp, monkeypatch, caplog):
