@@ -267,26 +267,17 @@ def _compile_settings():
     """The settings a prediction runs the compiled step under (entered once per prediction: about 0.1 ms).
 
     * More compiled variants (target counts, policies) than dynamo's default limit of 8 per function.
-    * No donated buffers: AOTAutograd lets the compiled backward write into the memory of the tensors the
-      forward saved for it, and checks that they alias no input or output, but not that they alias each
-      other. The step saves several views of one buffer (the rows of the contraction's products), so
-      with donation two gradients were written over each other and over products still to be read: with
-      one target and an RBF policy every gradient was wrong (torch 2.13.0; ``tests/test_compile.py``).
-      The backward then allocates its gradients, a few kilobytes per step. Inductor's on-disk cache does
-      not key its code on donation, so a cache key tag keeps code compiled with donation from being
-      served (the step's backward compiles with its forward, inside these settings: it saves the support
-      size, a symbol).
+    * The forward saves no views for the backward (``recompute_views``): the backward takes the tensors
+      it needs whole and slices them itself. AOTAutograd donates saved tensors to the compiled backward,
+      which writes its results into their memory, and it checks that a donated tensor aliases no input or
+      output, but not that it aliases another donated one. The step used to save several views of one
+      buffer (the rows of the contraction's products), and with one target, where the sizes matched,
+      the backward wrote gradients over each other and over products still to be read (an RBF policy's
+      gradient off by a third of its norm, torch 2.13.0; ``tests/test_compile.py``). Turning donation
+      off instead costs 12-18 % of a five-target evaluation.
     """
-    with (
-        torch._dynamo.config.patch(recompile_limit=64),
-        torch._functorch.config.patch(donated_buffer=False),
-        torch.compiler.config.patch(cache_key_tag=_CACHE_KEY_TAG),
-    ):
+    with torch._dynamo.config.patch(recompile_limit=64), torch._functorch.config.patch(recompute_views=True):
         yield
-
-
-_CACHE_KEY_TAG = "spmt_rl.propagation:no-donated-buffers"
-
 
 
 @functools.cache

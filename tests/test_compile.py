@@ -104,10 +104,10 @@ def test_compiled_propagation_equals_eager(ext, cartpole_gp, cartpole_gp_small):
 def test_a_single_target_compiles_to_the_eager_gradient(ext, cartpole_gp, policy_kind):
     """One target, both policies: the compiled step's trajectory and gradient agree with the eager ones.
 
-    With one target the compiled backward saves several views of one buffer (the contraction's products);
-    the propagator turns off AOTAutograd's buffer donation, which let the backward write gradients into
-    those views' shared memory: with an RBF policy the gradient was off by a third of its norm."""
-    torch._dynamo.reset()  # compile anew: a graph cached earlier in this process may predate the setting
+    With one target the compiled backward used to save several views of one buffer (the contraction's
+    products) and, donated that memory, wrote gradients over each other: an RBF policy's gradient was off
+    by a third of its norm. The propagator compiles with ``recompute_views``, so only whole tensors are saved."""
+    torch._dynamo.reset()  # compile anew: a graph compiled earlier in this process may predate the setting
     policy = _affine(0) if policy_kind == "affine" else helpers.rbf_policy(num_basis=20, seed=0)
     ref, gref = _run(Propagator(SPEC, policy, cartpole_gp.factors(), XI, 4), policy, taus=(0.3,))
     got, ggot = _run(Propagator(SPEC, policy, cartpole_gp.factors(), XI, 4, compile=True), policy, taus=(0.3,))
