@@ -105,9 +105,9 @@ def test_a_single_target_compiles_to_the_eager_gradient(ext, cartpole_gp, policy
     """One target, both policies: the compiled step's trajectory and gradient agree with the eager ones.
 
     With one target the compiled backward used to save several views of one buffer (the contraction's
-    products) and, donated that memory, wrote gradients over each other: an RBF policy's gradient was off
-    by a third of its norm. The propagator compiles with ``recompute_views``, so only whole tensors are saved."""
-    torch._dynamo.reset()  # compile anew: a graph compiled earlier in this process may predate the setting
+    products), reuse that memory for its outputs and write gradients over each other: an RBF policy's
+    gradient was off by a third of its norm. The propagator compiles with ``recompute_views``, so only
+    whole tensors are saved."""
     policy = _affine(0) if policy_kind == "affine" else helpers.rbf_policy(num_basis=20, seed=0)
     ref, gref = _run(Propagator(SPEC, policy, cartpole_gp.factors(), XI, 4), policy, taus=(0.3,))
     got, ggot = _run(Propagator(SPEC, policy, cartpole_gp.factors(), XI, 4, compile=True), policy, taus=(0.3,))
