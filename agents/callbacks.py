@@ -27,7 +27,9 @@ TensorBoard tags, one step per trial: ``rollout/cost_sum``, ``rollout/predicted_
 ``model/noise/<output>``, ``policy/objective``, ``policy/lbfgs_iterations``, ``time/model_fit_s``,
 ``time/policy_search_s``, ``time/rollout_s``, ``targets/utility/<i>``, with restarts
 ``policy/restart_objective/<k>`` (search ``k``, 0 the first), the figure ``rollout/predicted_vs_incurred``
-and, at trial 0, the text ``config``.
+and, at trial 0, the text ``config``. With ``target_proposal``: ``targets/count``,
+``targets/worst_candidate_cost_sum``, ``targets/proposed`` (the added target's first coordinate, in the
+trials that add one) and the figure ``targets/predicted_cost_over_range`` (:func:`proposal_figure`).
 """
 
 from __future__ import annotations
@@ -43,7 +45,8 @@ import numpy as np
 
 from spmt_rl.data import gp_input_names
 
-__all__ = ["CheckpointCallback", "ProgressCallback", "TensorBoardCallback", "cost_figure", "log_trial"]
+__all__ = ["CheckpointCallback", "ProgressCallback", "TensorBoardCallback", "cost_figure", "log_trial",
+           "proposal_figure"]
 
 
 class ProgressCallback:
@@ -149,6 +152,34 @@ def cost_figure(predicted: dict[str, np.ndarray], incurred: np.ndarray, dt: floa
     return fig
 
 
+def proposal_figure(rec: dict[str, Any], training_targets: np.ndarray, target_name: str = "target"):
+    """The predicted expected cost sum of the policy over the candidate targets of one trial, the training
+    targets' own predicted sums, and the target added (if any); a matplotlib ``Figure``.
+
+    Args:
+        rec: a trial's record with ``proposal_candidates`` `(m, T)`, ``proposal_cost_sums`` `(m,)`,
+            ``predicted_cost_sums`` `(n,)` (the training targets after the proposal) and ``proposed_target``.
+        training_targets: `(n, T)` the training targets after the proposal.
+        target_name: the label of the first target coordinate (the one plotted).
+    """
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6, 3.5), dpi=100)
+    ax = fig.subplots()
+    cand = np.asarray(rec["proposal_candidates"], dtype=np.float64)
+    sums = np.asarray(rec["proposal_cost_sums"], dtype=np.float64)
+    x = cand[:, 0]
+    ax.plot(x, sums, "o-", ms=3, label="candidates")
+    ax.plot(np.asarray(training_targets)[:, 0], rec["predicted_cost_sums"], "ks", ms=5, label="training targets")
+    if rec.get("proposed_target") is not None:
+        j = int(np.argmin(np.abs(cand - np.asarray(rec["proposed_target"])).max(-1)))
+        ax.plot(x[j], sums[j], "r*", ms=14, label="added")
+    ax.set(xlabel=target_name, ylabel="predicted cost sum", title=f"trial {rec['trial']}")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
 def log_trial(writer, agent, rec: dict[str, Any], predicted: dict[str, np.ndarray] | None) -> None:
     """Write one trial's record to TensorBoard (step = trial index)."""
     step = rec["trial"]
@@ -171,6 +202,13 @@ def log_trial(writer, agent, rec: dict[str, Any], predicted: dict[str, np.ndarra
     if rec.get("utilities") is not None:
         for i, u in enumerate(rec["utilities"]):
             writer.add_scalar(f"targets/utility/{i}", float(u), step)
+    if rec.get("proposal_cost_sums") is not None:
+        writer.add_scalar("targets/count", float(rec["num_training_targets"]), step)
+        writer.add_scalar("targets/worst_candidate_cost_sum", float(max(rec["proposal_cost_sums"])), step)
+        if rec.get("proposed_target") is not None:
+            writer.add_scalar("targets/proposed", float(rec["proposed_target"][0]), step)
+        fig = proposal_figure(rec, agent.training_targets, agent.spec.target_names[0])
+        writer.add_figure("targets/predicted_cost_over_range", fig, step, close=False)
     if agent.model.num_data:
         names = gp_input_names(agent.spec)
         ell, noise = agent.model.lengthscales.cpu().numpy(), agent.model.noise_var.cpu().numpy()

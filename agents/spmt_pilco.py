@@ -45,6 +45,7 @@ __all__ = ["AgentConfig", "SPMTPILCO", "check_config"]
 log = logging.getLogger(__name__)
 _DT = torch.float64
 TARGET_STRATEGIES = ("utility", "round_robin", "random")
+TARGET_PROPOSALS = (None, "worst_predicted")
 POLICIES = ("rbf", "affine")
 
 Callback = Callable[["SPMTPILCO", str, dict], "bool | None"]
@@ -76,6 +77,16 @@ class AgentConfig:
             with it every later choice, is what it would have been had the restarts run and lost.
         gp_iters: L-BFGS iterations per GP fit.
         target_selection: ``"utility"`` (Eq. 25), ``"round_robin"`` or ``"random"``.
+        target_proposal: ``None`` (the training targets stay as given) or ``"worst_predicted"``: after
+            each policy search the agent predicts, with its model, the expected cost sum of the current
+            policy at candidate targets spread over the env's whole target range (Eq. 13 per target),
+            and adds the worst candidate to the training targets if it is worse than every training
+            target, until there are ``max_training_targets`` (:meth:`SPMTPILCO.propose_target`). The new
+            target can take that trial's rollout, and every later search includes it; the trial budget
+            stays the same.
+        proposal_candidates: candidate targets per target coordinate (a grid over the target range, the
+            points the env admits; ``proposal_candidates ** T`` predictions per trial).
+        max_training_targets: the most training targets ``target_proposal`` may grow the list to.
         sparse_threshold, num_inducing: when and how the GP goes sparse.
         random_rollouts: rollouts with uniformly random actions before the first policy search.
         search_workers: processes that share each policy search's objective, the training targets cut
@@ -108,6 +119,9 @@ class AgentConfig:
     restart_trials: int | None = None
     gp_iters: int = 100
     target_selection: str = "utility"
+    target_proposal: str | None = None
+    proposal_candidates: int = 13
+    max_training_targets: int = 8
     sparse_threshold: int = 300
     num_inducing: int = 300
     random_rollouts: int = 1
@@ -163,8 +177,19 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
     if cfg.target_selection not in TARGET_STRATEGIES:
         raise ValueError(f"target_selection must be one of {TARGET_STRATEGIES}, got {cfg.target_selection!r}")
     for name in ("num_basis", "policy_iters", "policy_stall_iters", "gp_iters", "sparse_threshold", "num_inducing",
-                 "random_rollouts", "search_workers"):
+                 "random_rollouts", "search_workers", "proposal_candidates", "max_training_targets"):
         _positive_int(name, getattr(cfg, name))
+    if cfg.target_proposal not in TARGET_PROPOSALS:
+        raise ValueError(f"target_proposal must be one of {TARGET_PROPOSALS}, got {cfg.target_proposal!r}")
+    if cfg.target_proposal is not None:
+        if cfg.proposal_candidates < 2:
+            raise ValueError(f"proposal_candidates must be at least 2, got {cfg.proposal_candidates}")
+        if len(targets) > cfg.max_training_targets:
+            raise ValueError(f"max_training_targets ({cfg.max_training_targets}) is below the "
+                             f"{len(targets)} training targets given")
+        if len(proposal_grid(spec, cfg.proposal_candidates)) == 0:
+            raise ValueError(f"target_proposal: none of the {cfg.proposal_candidates}-point grid's targets over "
+                             f"[{spec.target_low.tolist()}, {spec.target_high.tolist()}] is admissible in this env")
     if cfg.threads is not None:
         _positive_int("threads", cfg.threads)
     if not isinstance(cfg.compile, bool):
@@ -182,6 +207,22 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
         raise ValueError("policy_restarts and restart_noise must be >= 0, got "
                          f"{cfg.policy_restarts} and {cfg.restart_noise}")  # fmt: skip
     return replace(cfg, training_targets=targets.tolist(), target_cov=xi.tolist(), horizon=horizon, seed=int(cfg.seed))
+
+
+def proposal_grid(spec: GoalEnvSpec, per_coordinate: int) -> np.ndarray:
+    """`(n, T)` candidate targets of ``target_proposal``: ``per_coordinate`` evenly spaced values per target
+    coordinate over ``[target_low, target_high]``, every combination the env admits
+    (:meth:`GoalEnvSpec.check_target`), in grid order."""
+    axes = [np.linspace(lo, hi, per_coordinate) for lo, hi in zip(spec.target_low, spec.target_high, strict=True)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, spec.target_dim)
+    keep = []
+    for g in grid:
+        try:
+            spec.check_target(g)
+        except ValueError:
+            continue
+        keep.append(g)
+    return np.array(keep, dtype=np.float64).reshape(-1, spec.target_dim)
 
 
 class SPMTPILCO:
@@ -473,6 +514,41 @@ class SPMTPILCO:
         probs = u / total if total > 0 and np.isfinite(total) else np.full(n, 1.0 / n)
         return int(self.np_rng.choice(n, p=probs)), u
 
+    def propose_target(self, train_cost_sums: np.ndarray) -> dict[str, Any]:
+        """Active target proposal (``target_proposal="worst_predicted"``): score the candidate targets
+        (:func:`proposal_grid`) by the current policy's predicted expected cost sum under the current
+        model, and add the worst one to the training targets if it is worse than the worst training target,
+        lies off the training targets (by at least half a grid step in some coordinate) and there is room
+        (``max_training_targets``).
+
+        Args:
+            train_cost_sums: `(n,)` predicted cost sums at the training targets.
+
+        Returns:
+            ``proposal_candidates`` `(m, T)`, ``proposal_cost_sums`` `(m,)`, ``proposed_target`` (the added
+            target, `(T,)`, or None) and ``proposal_prediction``, the candidates' predicted trajectories
+            (:meth:`predict_trajectory`).
+        """
+        cfg, spec = self.config, self.spec
+        candidates = proposal_grid(spec, cfg.proposal_candidates)
+        pred = self.predict_trajectory(candidates)
+        sums = pred["cost_mean"].sum(-1)
+        step = (spec.target_high - spec.target_low) / (cfg.proposal_candidates - 1)
+        scale = np.where(step > 0, step, 1.0)
+        gap = np.abs(candidates[:, None, :] - self.training_targets[None]) / scale  # (m, n, T) in grid steps
+        off = (gap.max(-1) >= 0.5).all(-1)  # (m,)
+        out: dict[str, Any] = {"proposal_candidates": candidates, "proposal_cost_sums": sums,
+                               "proposed_target": None, "proposal_prediction": pred}
+        if not off.any() or len(self.training_targets) >= cfg.max_training_targets:
+            return out
+        j = int(np.flatnonzero(off)[np.argmax(sums[off])])
+        if sums[j] > np.max(train_cost_sums):
+            targets = [*self.config.training_targets, candidates[j].tolist()]
+            self.config = replace(self.config, training_targets=targets)
+            out["proposed_target"] = candidates[j]
+            out["proposed_index"] = j
+        return out
+
     def _default_callbacks(self) -> list[Callback]:
         cbs: list[Callback] = [ProgressCallback()] if self.progress else []
         if self.log_dir is not None:
@@ -494,9 +570,9 @@ class SPMTPILCO:
         cfg = self.config
         if cfg.threads is not None:
             torch.set_num_threads(cfg.threads)
-        if cfg.search_workers > 1 and len(cfg.training_targets) > 1:
-            self._workers = ObjectiveWorkers(min(cfg.search_workers, len(cfg.training_targets)),
-                                             torch.get_num_threads())
+        most = cfg.max_training_targets if cfg.target_proposal is not None else len(cfg.training_targets)
+        if cfg.search_workers > 1 and most > 1:
+            self._workers = ObjectiveWorkers(min(cfg.search_workers, most), torch.get_num_threads())
         self._emit("learn_start", {"n_trials": n_trials})
         try:
             self._learn(n_trials)
@@ -534,6 +610,8 @@ class SPMTPILCO:
             if not self._emit("policy_search", rec):
                 return
             pred_all = self.predict_trajectory(self.training_targets)
+            if cfg.target_proposal is not None:
+                self._propose(rec, pred_all)
             k, util = self.select_target(trial, pred_all["state_cov"])
             sums = pred_all["cost_mean"].sum(-1)
             rec.update(target_index=k, utilities=None if util is None else util.tolist(),
@@ -545,6 +623,23 @@ class SPMTPILCO:
             self.last_prediction = {name: value[k] for name, value in pred_all.items()}
             if not self._end_trial(rec):
                 return
+
+    def _propose(self, rec: dict[str, Any], pred_all: dict[str, np.ndarray]) -> None:
+        """:meth:`propose_target` within a trial: records it in ``rec`` and, if a target was added, appends
+        its prediction to ``pred_all`` (in place), so that it can take this trial's rollout."""
+        t0 = time.perf_counter()
+        prop = self.propose_target(pred_all["cost_mean"].sum(-1))
+        rec.update(proposal_s=time.perf_counter() - t0, proposal_candidates=prop["proposal_candidates"].tolist(),
+                   proposal_cost_sums=prop["proposal_cost_sums"].tolist(),
+                   proposed_target=None if prop["proposed_target"] is None else prop["proposed_target"].tolist(),
+                   num_training_targets=len(self.training_targets))  # fmt: skip
+        if prop["proposed_target"] is not None:
+            j = prop["proposed_index"]
+            for name, value in prop["proposal_prediction"].items():
+                pred_all[name] = np.concatenate([pred_all[name], value[j : j + 1]])
+            log.info("trial %d: training target %s added (predicted cost sum %.2f, worst of %d candidates); "
+                     "%d training targets", rec["trial"], prop["proposed_target"].tolist(),
+                     prop["proposal_cost_sums"][j], len(prop["proposal_candidates"]), len(self.training_targets))
 
     def _end_trial(self, rec: dict[str, Any]) -> bool:
         rec["target"] = self.training_targets[rec["target_index"]].tolist()

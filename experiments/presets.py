@@ -82,6 +82,13 @@ PRESETS: dict[str, Preset] = {
         "SPMTCartPole-v0", AgentConfig(_FIVE, _xi(0.1**2, 0, 0, 0), **_FIVE_TARGET_SEARCH, **_TWO_CORES), trials=20,
         description="Experiment 1: five targets, Xi = diag(0.1^2, 0, 0, 0), 20 trials",
     ),
+    "cartpole-auto": Preset(
+        "SPMTCartPole-v0",
+        AgentConfig(_FIVE, _xi(0.1**2, 0, 0, 0), target_proposal="worst_predicted", max_training_targets=8,
+                    **_FIVE_TARGET_SEARCH, **_TWO_CORES),
+        trials=20,
+        description="Experiment 1 with active target proposal: up to 3 more training targets over [-1.5, 1.5] m",
+    ),
     "cartpole-exp2": Preset(
         "SPMTCartPole-v0", AgentConfig(_FIVE, _xi(0, 0, 0, 0), **_FIVE_TARGET_SEARCH, **_TWO_CORES), trials=20,
         description="Experiment 2: five targets, Xi = 0, 20 trials",

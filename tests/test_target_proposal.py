@@ -1,0 +1,90 @@
+"""Active target proposal (``target_proposal="worst_predicted"``): the candidate grid, the rule that adds
+a target, its record, its TensorBoard output and an exact resume of a run whose targets grew."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from helpers import SPEC
+
+from spmt_rl.agents.spmt_pilco import SPMTPILCO, proposal_grid
+
+
+def test_the_grid_spans_the_env_target_range():
+    g = proposal_grid(SPEC, 13)
+    assert g.shape == (13, 1)
+    np.testing.assert_allclose(g[:, 0], np.linspace(-1.5, 1.5, 13), rtol=0, atol=1e-15)
+
+
+def test_the_grid_keeps_only_targets_the_env_admits():
+    """The arm's target box holds goals that are not tower goals; its rule filters them."""
+    env = gym.make("SPMTLynxArm-v0")
+    spec = env.unwrapped.goal_spec
+    g = proposal_grid(spec, 4)
+    assert 0 < len(g) <= 4**spec.target_dim
+    for t in g:
+        spec.check_target(t)
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def proposing(small_agent, tmp_path_factory):
+    run = tmp_path_factory.mktemp("proposal")
+    agent = small_agent(run, training_targets=[0.0], target_proposal="worst_predicted", proposal_candidates=5,
+                        max_training_targets=3)
+    return agent.learn(n_trials=4), run
+
+
+def test_a_proposal_adds_the_worst_candidate_off_the_training_targets(proposing):
+    agent, _ = proposing
+    recs = [h for h in agent.history if h["kind"] == "policy"]
+    assert len(recs) == 3
+    n = 1
+    for h in recs:
+        cand = np.array(h["proposal_candidates"])
+        sums = np.array(h["proposal_cost_sums"])
+        np.testing.assert_allclose(cand[:, 0], [-1.5, -0.75, 0.0, 0.75, 1.5])
+        before = agent.training_targets[:n, 0]
+        off = np.abs(cand[:, 0][:, None] - before[None]).min(1) >= 0.375
+        worst = int(np.flatnonzero(off)[np.argmax(sums[off])])
+        train_worst = max(h["predicted_cost_sums"][:n])
+        if h["proposed_target"] is not None:
+            assert h["proposed_target"] == cand[worst].tolist() and sums[worst] > train_worst
+            n += 1
+        else:
+            assert n == 3 or sums[worst] <= train_worst
+        assert h["num_training_targets"] == n and len(h["predicted_cost_sums"]) == n
+    assert agent.training_targets.shape == (n, 1) and agent.config.training_targets[0] == [0.0]
+
+
+def test_a_proposal_predicts_the_candidates_with_the_trials_model(proposing):
+    """The recorded sums are the agent's own prediction at the candidates: checked at the last trial,
+    whose model (fitted at the trial's start) and searched policy are still the agent's."""
+    agent, _ = proposing
+    h = agent.history[-1]
+    pred = agent.predict_trajectory(np.array(h["proposal_candidates"]))
+    np.testing.assert_allclose(pred["cost_mean"].sum(-1), h["proposal_cost_sums"], rtol=1e-10)
+
+
+def test_a_proposal_logs_its_figure_and_scalars(proposing):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    _, run = proposing
+    ea = EventAccumulator(str(run), size_guidance={"images": 0, "scalars": 0}).Reload()
+    assert "targets/predicted_cost_over_range" in ea.Tags()["images"]
+    counts = [e.value for e in ea.Scalars("targets/count")]
+    assert len(counts) == 3 and counts == sorted(counts) and counts[-1] <= 3
+    assert "targets/worst_candidate_cost_sum" in ea.Tags()["scalars"]
+
+
+def test_a_run_whose_targets_grew_resumes_exactly(small_agent, tmp_path):
+    kw = dict(training_targets=[0.0], target_proposal="worst_predicted", proposal_candidates=5,
+              max_training_targets=3)
+    whole = small_agent(tmp_path / "whole", **kw).learn(n_trials=4)
+    part = small_agent(tmp_path / "part", **kw).learn(n_trials=3)
+    env = gym.make("SPMTCartPole-v0")
+    resumed = SPMTPILCO.load(tmp_path / "part" / "checkpoint.pt", env, progress=False).learn(n_trials=4)
+    assert resumed.config.training_targets == whole.config.training_targets
+    assert resumed.history[-1]["proposal_cost_sums"] == whole.history[-1]["proposal_cost_sums"]
+    for a, b in zip(resumed.rollouts, whole.rollouts, strict=True):
+        np.testing.assert_array_equal(a["states"], b["states"])
+    del part
