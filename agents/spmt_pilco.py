@@ -84,6 +84,13 @@ class AgentConfig:
             target, until there are ``max_training_targets`` (:meth:`SPMTPILCO.propose_target`). The new
             target can take that trial's rollout, and every later search includes it; the trial budget
             stays the same.
+        target_curriculum: 0 (off), or the policy trial (counted from 0) from which every training target
+            is in the objective: before it, the targets join in rings of equal distance from their centre
+            (the mean of the given targets, in grid-step units of the target range), nearest ring first,
+            ring ``r`` of ``R`` at policy trial ``r * target_curriculum / (R - 1)``, rounded (halves up)
+            (:meth:`SPMTPILCO.active_targets`). One policy learned near the centre, then stretched
+            outwards, keeps one swing-up direction across the targets. Rollouts go to the active targets;
+            ``target_proposal`` starts once all are in.
         proposal_candidates: candidate targets per target coordinate (a grid over the target range, the
             points the env admits; ``proposal_candidates ** T`` predictions per trial).
         max_training_targets: the most training targets ``target_proposal`` may grow the list to.
@@ -119,6 +126,7 @@ class AgentConfig:
     restart_trials: int | None = None
     gp_iters: int = 100
     target_selection: str = "utility"
+    target_curriculum: int = 0
     target_proposal: str | None = None
     proposal_candidates: int = 13
     max_training_targets: int = 8
@@ -179,6 +187,9 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
     for name in ("num_basis", "policy_iters", "policy_stall_iters", "gp_iters", "sparse_threshold", "num_inducing",
                  "random_rollouts", "search_workers", "proposal_candidates", "max_training_targets"):
         _positive_int(name, getattr(cfg, name))
+    if isinstance(cfg.target_curriculum, bool) or not isinstance(cfg.target_curriculum, int | np.integer) \
+            or cfg.target_curriculum < 0:
+        raise ValueError(f"target_curriculum must be a non-negative integer, got {cfg.target_curriculum!r}")
     if cfg.target_proposal not in TARGET_PROPOSALS:
         raise ValueError(f"target_proposal must be one of {TARGET_PROPOSALS}, got {cfg.target_proposal!r}")
     if cfg.target_proposal is not None:
@@ -223,6 +234,18 @@ def proposal_grid(spec: GoalEnvSpec, per_coordinate: int) -> np.ndarray:
             continue
         keep.append(g)
     return np.array(keep, dtype=np.float64).reshape(-1, spec.target_dim)
+
+
+def target_rings(spec: GoalEnvSpec, targets: np.ndarray) -> np.ndarray:
+    """`(n,)` ring index of each target for ``target_curriculum``: targets ranked by their distance from the
+    targets' mean, measured per coordinate in units of the target range (``target_high - target_low``),
+    equal distances (to 1e-9) sharing a ring; 0 is the nearest."""
+    targets = np.asarray(targets, dtype=np.float64)
+    span = spec.target_high - spec.target_low
+    scale = np.where(span > 0, span, 1.0)
+    d = np.linalg.norm((targets - targets.mean(0)) / scale, axis=-1)
+    levels = np.unique(np.round(d, 9))
+    return np.searchsorted(levels, np.round(d, 9))
 
 
 class SPMTPILCO:
@@ -396,11 +419,34 @@ class SPMTPILCO:
         S1 = np.concatenate([r["next_states"] for r in self.rollouts])
         return transition_dataset(S, A, S1, self.spec)
 
-    def objective(self, propagator: Propagator | None = None) -> tuple[torch.Tensor, Trajectory]:
-        """``E_tau[J(theta)]`` (Eq. 13): mean over training targets of the summed expected costs."""
+    def objective(self, propagator: Propagator | None = None, targets: torch.Tensor | None = None
+                  ) -> tuple[torch.Tensor, Trajectory]:
+        """``E_tau[J(theta)]`` (Eq. 13): mean over training targets of the summed expected costs.
+
+        Args:
+            propagator: the prediction to use (default: a new eager one).
+            targets: `(n, D)` state-space targets (default: those of :meth:`active_targets`).
+        """
         prop = propagator or self._propagator()
-        traj = prop(self.spec.start_mean, self.spec.start_cov, self.target_states)
+        if targets is None:
+            targets = self.target_states[self.active_targets()]
+        traj = prop(self.spec.start_mean, self.spec.start_cov, targets)
         return traj.cost_means.sum(-1).mean(), traj
+
+    def active_targets(self) -> np.ndarray:
+        """Indices (ascending) of the training targets the next policy search uses: all of them, except
+        during the ``target_curriculum`` (see :class:`AgentConfig`), which counts the policy trials in
+        :attr:`history`."""
+        n, c = len(self.training_targets), self.config.target_curriculum
+        j = sum(1 for h in self.history if h["kind"] == "policy")
+        if c == 0 or j >= c or n == 1:
+            return np.arange(n)
+        ring = target_rings(self.spec, self.training_targets)
+        rings = ring.max() + 1
+        if rings == 1:
+            return np.arange(n)
+        joins = np.floor(np.arange(rings) * c / (rings - 1) + 0.5)  # halves round up
+        return np.flatnonzero(joins[ring] <= j)
 
     def _emit(self, event: str, info: dict[str, Any]) -> bool:
         """Call every callback; False if one asked to stop."""
@@ -423,15 +469,16 @@ class SPMTPILCO:
         """
         prop = self._propagator(compile=self.config.compile)
         params = [p for p in self.policy.parameters() if p.requires_grad]
+        targets = self.target_states[self.active_targets()]
         if self._workers is not None:
-            self._workers.setup(prop, self.spec.start_mean, self.spec.start_cov, self.target_states)
+            self._workers.setup(prop, self.spec.start_mean, self.spec.start_cov, targets)
 
             def loss_fn():
                 return self._workers.objective(params)
         else:
 
             def loss_fn():
-                return self.objective(prop)[0]
+                return self.objective(prop, targets)[0]
 
         max_iter = max_iter or self.config.policy_iters
         self._emit("search_start", {"max_iter": max_iter, "label": label})
@@ -502,8 +549,12 @@ class SPMTPILCO:
         return np.clip(np.linalg.det(state_covs[:, 1:]), 0, None).sum(-1)
 
     def select_target(self, trial: int, state_covs: np.ndarray | None = None) -> tuple[int, np.ndarray | None]:
-        """Index of the training target for the next rollout, and the utilities (``"utility"`` only)."""
-        n = len(self.training_targets)
+        """Index of the training target for the next rollout, and the utilities (``"utility"`` only).
+
+        With ``state_covs`` `(n, H + 1, D, D)` the choice is among those ``n`` targets (the active ones during
+        a curriculum) and the index is into them.
+        """
+        n = len(self.training_targets) if state_covs is None else len(state_covs)
         rule = self.config.target_selection
         if rule == "round_robin":
             return trial % n, None
@@ -609,18 +660,23 @@ class SPMTPILCO:
             rec.update(policy_search_s=time.perf_counter() - t0, **{f"policy_{k}": v for k, v in search.items()})
             if not self._emit("policy_search", rec):
                 return
-            pred_all = self.predict_trajectory(self.training_targets)
-            if cfg.target_proposal is not None:
+            active = self.active_targets()
+            pred_all = self.predict_trajectory(self.training_targets[active])
+            if cfg.target_proposal is not None and len(active) == len(self.training_targets):
                 self._propose(rec, pred_all)
-            k, util = self.select_target(trial, pred_all["state_cov"])
+                active = np.arange(len(self.training_targets))
+            if cfg.target_curriculum:
+                rec["active_targets"] = active.tolist()
+            i, util = self.select_target(trial, pred_all["state_cov"])
+            k = int(active[i])
             sums = pred_all["cost_mean"].sum(-1)
             rec.update(target_index=k, utilities=None if util is None else util.tolist(),
                        predicted_cost_sums=sums.tolist(), predicted_cost_sum=float(sums.mean()),
-                       predicted_cost_sum_rollout_target=float(sums[k]))  # fmt: skip
+                       predicted_cost_sum_rollout_target=float(sums[i]))  # fmt: skip
             t0 = time.perf_counter()
             self.rollouts.append(self._rollout(self.training_targets[k], random_actions=False))
             rec.update(rollout_s=time.perf_counter() - t0, cost_sum=float(self.rollouts[-1]["costs"].sum()))
-            self.last_prediction = {name: value[k] for name, value in pred_all.items()}
+            self.last_prediction = {name: value[i] for name, value in pred_all.items()}
             if not self._end_trial(rec):
                 return
 
