@@ -35,8 +35,18 @@ CRITERIA = (("every covered target <= 0.3", "max_cost_covered", 0.3),
             ("covered mean <= 0.3", "mean_cost_covered", 0.3))
 
 
-#: Agent settings that name an experiment rather than vary within one (left out of its label).
+#: Agent settings compared apart (:func:`_group_key`): the seed never splits an experiment, ``extra`` is free-form
+#: notes, and the rest are compared by value below.
 _SETTINGS_OF_THE_PRESET = ("training_targets", "target_cov", "seed", "horizon", "policy", "extra")
+
+
+def _differs(a, b) -> bool:
+    """Whether two settings differ: numbers and nested lists of numbers by value (to 1e-12), others by ``==``."""
+    try:
+        x, y = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    except (TypeError, ValueError):
+        return a != b
+    return x.shape != y.shape or not np.allclose(x, y, rtol=1e-12, atol=0)
 
 
 def _group_key(row: dict[str, Any]) -> str:
@@ -44,17 +54,33 @@ def _group_key(row: dict[str, Any]) -> str:
     (from the agent's defaults for a name that is not a preset); seeds excluded.
 
     Runs of one preset made with different settings (e.g. ``--policy-restarts``, or a sweep's one process
-    per job) are different experiments.
+    per job) are different experiments. That includes the policy, ``Xi``, a horizon the preset sets and the
+    training targets (the run's ``training_targets``; with ``target_proposal``, a list that starts with the
+    preset's and grew is the preset's).
     """
     from .presets import PRESETS
 
     name = str(row.get("preset") or row.get("name", ""))
     config = row.get("config") or {}
-    if name in PRESETS:
-        base = asdict(PRESETS[name].agent)
+    preset = PRESETS.get(name)
+    if preset is not None:
+        base = asdict(preset.agent)
     else:
         base = {f.name: f.default for f in fields(AgentConfig) if f.default is not MISSING}
     off = {k: v for k, v in config.items() if k not in _SETTINGS_OF_THE_PRESET and base.get(k, None) != v}
+    for k in ("policy", "target_cov"):
+        if k in config and k in base and base[k] is not None and _differs(config[k], base[k]):
+            off[k] = config[k]
+    if preset is not None and preset.agent.horizon is not None and "horizon" in config \
+            and _differs(config["horizon"], preset.agent.horizon):
+        off["horizon"] = config["horizon"]
+    targets = row.get("training_targets")
+    if preset is not None and targets is not None:
+        given = preset.agent.training_targets
+        proposing = config.get("target_proposal", base.get("target_proposal")) is not None
+        grown = proposing and len(targets) > len(given)
+        if _differs(targets[: len(given)] if grown else targets, given):
+            off["training_targets"] = targets
     return name + "".join(f" {k}={v}" for k, v in sorted(off.items()))
 
 

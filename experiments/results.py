@@ -48,10 +48,12 @@ def run_summary(run_dir: Path, agents: Sequence, preset: str | None) -> dict[str
     """
     agent = agents[0]
     hist = [h for a in agents for h in a.history]
+    # independent controllers of a run with seed s have the seeds s * n + i (Preset.independent)
+    seed = agent.config.seed // len(agents)
     return {
         "name": Path(run_dir).name,
         "preset": preset,
-        "seed": agent.config.seed,
+        "seed": seed,
         "config": {k: v for k, v in asdict(agent.config).items() if k not in ("seed", "training_targets", "extra")},
         "trials": sum(len(a.rollouts) for a in agents),
         "experience_s": float(sum(len(r["states"]) for a in agents for r in a.rollouts) * agent.spec.dt),

@@ -147,3 +147,6 @@ def test_independent_controllers_are_seeded_s_times_n_plus_i(tmp_path, seed):
     assert [a.training_targets.tolist() for a in agents] == [[[-0.5]], [[0.5]]]
     assert [a.config.seed for a in agents] == [2 * seed, 2 * seed + 1]
     assert runs.read_preset(run)["seed"] == seed
+    from spmt_rl.experiments.results import run_summary
+
+    assert run_summary(run, agents, "cartpole-tiny-independent")["seed"] == seed  # the run's, not controller 0's

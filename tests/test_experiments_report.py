@@ -71,3 +71,27 @@ def test_aggregate_seeds_rejects_a_run_given_twice_and_tolerates_missing_numbers
     (g,) = aggregate_seeds([a, b])
     assert g["mean_cost_between_mean"] is None and "seed_mean_curve" not in g
     assert g["mean_cost_covered_mean"] == pytest.approx(0.3)
+
+
+def test_runs_with_another_policy_xi_or_targets_are_other_experiments():
+    """Only the seed and the free-form notes may differ within one experiment; training targets that grew by
+    target proposal still belong to the preset's experiment."""
+    curve = [0.9, 0.3, 0.3, 0.3, 0.9]
+    five = [[-1.0], [-0.5], [0.0], [0.5], [1.0]]
+    xi = [[0.010000000000000002, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0]]
+    rows = [
+        {**results_row("cartpole-exp1", 0, 0.3, curve, target_cov=xi, policy="rbf"), "training_targets": five},
+        {**results_row("cartpole-exp1", 1, 0.3, curve, target_cov=xi, policy="affine"), "training_targets": five},
+        {**results_row("cartpole-exp1", 2, 0.3, curve, target_cov=np.zeros((4, 4)).tolist()),
+         "training_targets": five},
+        {**results_row("cartpole-exp1", 3, 0.3, curve), "training_targets": [[0.0]]},
+        {**results_row("cartpole-exp1", 4, 0.3, curve), "training_targets": [*five, [1.5]]},
+        {**results_row("cartpole-auto", 0, 0.3, curve), "training_targets": [*five, [1.5], [-1.5]]},
+        {**results_row("cartpole-auto", 1, 0.3, curve), "training_targets": five},
+    ]
+    groups = {g["group"]: g["seeds"] for g in aggregate_seeds(rows)}
+    assert groups.pop("cartpole-exp1") == [0]
+    assert groups.pop("cartpole-exp1 policy=affine") == [1]
+    assert [k.split()[1][:11] for k in groups if k.startswith("cartpole-exp1")] == ["target_cov=", "training_ta",
+                                                                                   "training_ta"]
+    assert groups["cartpole-auto"] == [0, 1]
