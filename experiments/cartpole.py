@@ -259,7 +259,7 @@ def swing_up_times(costs: np.ndarray, threshold: float = 0.5, dt: float = DT) ->
 # ----------------------------------------------------------------------------- a run directory
 def evaluate_cartpole(run_dir: Path, agents: Sequence, preset: str | None, rollouts: int, seed: int,
                       generalisation: bool, generalisation_rollouts: int,
-                      env_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
+                      env_kwargs: dict[str, Any] | None = None, covered: float = 1.2) -> dict[str, Any]:
     """Test a cart-pole run; write ``evaluation.json`` (and with ``generalisation`` ``results.json``, figures).
 
     Args:
@@ -272,6 +272,8 @@ def evaluate_cartpole(run_dir: Path, agents: Sequence, preset: str | None, rollo
             :data:`TEST_TARGETS`, the predicted against incurred cost at ``tau = -0.5`` m, Figures 3
             and 4 and a filmstrip at the unseen :data:`FILMSTRIP_TARGET`.
         env_kwargs: the env's settings (a preset's ``env_kwargs``).
+        covered: the judged range (a preset's ``covered``): ``mean_cost_covered`` and ``max_cost_covered``
+            are over the test targets with ``|tau| <= covered``; recorded as ``covered`` in ``results.json``.
 
     Returns:
         The contents of ``evaluation.json``, with ``generalisation`` the contents of ``results.json``.
@@ -300,7 +302,7 @@ def evaluate_cartpole(run_dir: Path, agents: Sequence, preset: str | None, rollo
     R = generalisation_rollouts
     gen = evaluate_generalisation(policy, TEST_TARGETS, R, H, seed, env_kwargs=kw)
     cost = np.asarray(gen["mean_cost_per_step"])
-    covered, between = target_masks(gen["targets"], taus)
+    mask, between = target_masks(gen["targets"], taus, covered=covered)
     near = agents[int(np.argmin(np.abs(taus + 0.5)))] if independent else agent  # Exp. 3: the -0.5 controller
     pred = near.predict_trajectory(-0.5)
     incurred = rollout_costs(policy, [-0.5], R, H, seed + 10**6, kw)[0]  # (R, H)
@@ -308,8 +310,9 @@ def evaluate_cartpole(run_dir: Path, agents: Sequence, preset: str | None, rollo
     res = run_summary(run_dir, agents, preset)
     res.update({
         "expected_at_-0.5": float(pred["cost_mean"][0].mean()), "incurred_at_-0.5": float(incurred.mean()),
-        "mean_cost_covered": float(cost[covered].mean()), "mean_cost_between": float(cost[between].mean()),
-        "max_cost_covered": float(cost[covered].max()), "generalisation": gen,
+        "covered": covered, "mean_cost_covered": float(cost[mask].mean()),
+        "mean_cost_between": float(cost[between].mean()), "max_cost_covered": float(cost[mask].max()),
+        "generalisation": gen,
     })  # fmt: skip
     f3 = figure3(gen, taus, target_sd=float(np.sqrt(xi[0, 0])) if xi[0, 0] > 0 else None,
                  title=f"{res['name']}\ncost per step at the test targets")
@@ -319,8 +322,9 @@ def evaluate_cartpole(run_dir: Path, agents: Sequence, preset: str | None, rollo
     artifacts = [("figure3", "eval/figure3", f3), ("figure4", "eval/figure4", f4),
                  (f"filmstrip_tau{FILMSTRIP_TARGET:+.1f}", "eval/filmstrip", strip)]
     write_results(run_dir, res, artifacts, step=res["trials"])
-    log.info("test targets in [-1.2, 1.2]: mean cost per step %.4f (max %.4f); between training targets %.4f; "
-             "at -0.5: expected %.4f, incurred %.4f", res["mean_cost_covered"], res["max_cost_covered"],
+    log.info("test targets in [-%g, %g]: mean cost per step %.4f (max %.4f); between training targets %.4f; "
+             "at -0.5: expected %.4f, incurred %.4f", covered, covered, res["mean_cost_covered"],
+             res["max_cost_covered"],
              res["mean_cost_between"], res["expected_at_-0.5"], res["incurred_at_-0.5"])
     out["generalisation"] = res
     return out

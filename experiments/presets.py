@@ -35,6 +35,8 @@ class Preset:
             seed ``s`` uses seed ``s * n + i`` (``n`` training targets), so runs never share seeds.
         env_kwargs: keyword arguments of ``gym.make`` (training and evaluation).
         description: one line for ``spmt-rl train --help``.
+        covered: the cart-pole's judged range: the "covered" results average over the test targets with
+            ``|tau| <= covered`` m (the paper's claim is about 1.2 m).
     """
 
     env_id: str
@@ -43,6 +45,7 @@ class Preset:
     independent: bool = False
     env_kwargs: dict = field(default_factory=dict)
     description: str = ""
+    covered: float = 1.2
 
 
 def block_goal(block: int, tower_xy=TOWER_XY, b: float = BLOCK_SIZE) -> tuple[float, float, float]:
@@ -86,7 +89,7 @@ PRESETS: dict[str, Preset] = {
         "SPMTCartPole-v0",
         AgentConfig(_FIVE, _xi(0.1**2, 0, 0, 0), target_proposal="worst_predicted", max_training_targets=8,
                     **_FIVE_TARGET_SEARCH, **_TWO_CORES),
-        trials=20,
+        trials=20, covered=1.5,
         description="Experiment 1 with active target proposal: up to 3 more training targets over [-1.5, 1.5] m",
     ),
     "cartpole-exp2": Preset(

@@ -92,7 +92,8 @@ def aggregate_seeds(rows: Sequence[dict[str, Any]], covered: float = 1.2) -> lis
             ``config`` (the agent's settings; runs whose settings differ are different experiments),
             ``seed``, the floats of :data:`POOLED` and optionally ``generalisation`` with ``targets``
             `(T,)` and ``mean_cost_per_step`` `(T,)`.
-        covered: half-width of the test-target range the paper's claim is about (``|tau| <= covered``).
+        covered: half-width of the test-target range the paper's claim is about (``|tau| <= covered``), for
+            runs that do not record their own (``covered`` in ``results.json``, from the preset).
 
     Returns:
         One dict per experiment, in first-seen order: ``group``, ``seeds``, ``n``; for each key of
@@ -133,7 +134,11 @@ def aggregate_seeds(rows: Sequence[dict[str, Any]], covered: float = 1.2) -> lis
             if all(t.shape == tts[0].shape and np.allclose(t, tts[0]) for t in tts):
                 curves = np.asarray([g["mean_cost_per_step"] for g in gens], dtype=np.float64)  # (n, T)
                 curve = curves.mean(0)
-                inside = np.abs(tts[0]) <= covered + 1e-9
+                ranges = {r.get("covered", covered) for r in runs}
+                if len(ranges) > 1:
+                    raise ValueError(f"experiment {key!r} mixes judged ranges {sorted(ranges)}")
+                agg["covered"] = ranges.pop()
+                inside = np.abs(tts[0]) <= agg["covered"] + 1e-9
                 agg["targets"] = tts[0].tolist()
                 agg["seed_curves"] = curves.tolist()
                 agg["seed_mean_curve"] = curve.tolist()
@@ -199,18 +204,20 @@ def _pooled_table(groups: Sequence[dict[str, Any]]) -> str:
         k = g.get("meets", {}).get(label)
         return "-" if k is None else f"{k}/{g['n']}"
 
-    header = ("experiment", "seeds", "n", "covered", "worst covered target", "between", "incurred@-0.5",
-              *(label for label, _, _ in CRITERIA))
+    header = ("experiment", "seeds", "n", "|tau| <=", "covered", "worst covered target", "between",
+              "incurred@-0.5", *(label for label, _, _ in CRITERIA))
     lines = [
-        (g["group"], ",".join(str(s) for s in g["seeds"]), str(g["n"]), span(g, "mean_cost_covered"),
+        (g["group"], ",".join(str(s) for s in g["seeds"]), str(g["n"]), f"{g.get('covered', 1.2):g}",
+         span(g, "mean_cost_covered"),
          "-" if g.get("max_seed_mean_covered") is None else f"{g['max_seed_mean_covered']:.4f}",
          span(g, "mean_cost_between"), span(g, "incurred_at_-0.5"), *(meets(g, label) for label, _, _ in CRITERIA))
         for g in groups
     ]  # fmt: skip
     out = [_text_table(header, lines)]
     out.append(
-        "pooled over seeds: mean [min, max]; worst covered target: the largest cost per step over "
-        "|tau| <= 1.2 m of the seed-averaged curve (the paper's claim: <= 0.3); the last columns: seeds that "
-        "meet each criterion"
+        "pooled over seeds: mean [min, max]; covered: the test targets with |tau| <= the experiment's judged "
+        "range (m; the paper's 1.2 unless the preset sets another); worst covered target: the largest cost per "
+        "step there of the seed-averaged curve (the paper's claim: <= 0.3); the last columns: seeds that meet "
+        "each criterion"
     )
     return "\n".join(out)

@@ -217,4 +217,4 @@ def evaluate(run_dir: Path, rollouts: int = EVAL_ROLLOUTS, seed: int = EVAL_SEED
     from .cartpole import evaluate_cartpole
 
     return evaluate_cartpole(run_dir, agents, preset["name"], rollouts, seed, generalisation,
-                             generalisation_rollouts, env_kwargs)  # fmt: skip
+                             generalisation_rollouts, env_kwargs, covered=preset.get("covered", 1.2))  # fmt: skip

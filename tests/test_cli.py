@@ -4,6 +4,7 @@ import json
 from dataclasses import replace
 
 import gymnasium as gym
+import numpy as np
 import pytest
 
 from spmt_rl.agents.spmt_pilco import SPMTPILCO
@@ -24,6 +25,8 @@ def test_cli_train_evaluate_and_resume(tmp_path):
     res = json.loads((run / "results.json").read_text())
     assert len(res["generalisation"]["mean_cost_per_step"]) == 31 and res["trials"] == 2
     assert 0 <= res["mean_cost_covered"] <= res["max_cost_covered"] <= 1
+    cost, tt = np.array(res["generalisation"]["mean_cost_per_step"]), np.array(res["generalisation"]["targets"])
+    assert res["covered"] == 1.2 and res["max_cost_covered"] == pytest.approx(cost[np.abs(tt) <= 1.2 + 1e-9].max())
     for name in ("figure3.png", "figure4.png", "filmstrip_tau+0.3.png"):
         assert (run / "figures" / name).stat().st_size > 1000
     table = report([run], figure=tmp_path / "cmp" / "figure3_all.png")

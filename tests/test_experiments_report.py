@@ -95,3 +95,15 @@ def test_runs_with_another_policy_xi_or_targets_are_other_experiments():
     assert [k.split()[1][:11] for k in groups if k.startswith("cartpole-exp1")] == ["target_cov=", "training_ta",
                                                                                    "training_ta"]
     assert groups["cartpole-auto"] == [0, 1]
+
+
+def test_each_experiment_is_judged_over_its_own_range():
+    """A run records the range its preset judges it over (``covered``); the pooled worst covered target uses it."""
+    curve = [0.9, 0.3, 0.3, 0.3, 0.8]  # at -1.5, -1, 0, 1, 1.5
+    wide = [{**results_row("cartpole-auto", s, 0.3, curve), "covered": 1.5} for s in (0, 1)]
+    narrow = [results_row("cartpole-exp1", s, 0.3, curve) for s in (0, 1)]  # no record: the default, 1.2
+    g_wide, g_narrow = aggregate_seeds(wide + narrow)
+    assert (g_wide["covered"], g_wide["max_seed_mean_covered"]) == (1.5, pytest.approx(0.9))
+    assert (g_narrow["covered"], g_narrow["max_seed_mean_covered"]) == (1.2, pytest.approx(0.3))
+    with pytest.raises(ValueError, match="mixes judged ranges"):
+        aggregate_seeds([wide[0], {**wide[1], "covered": 1.2}])
