@@ -76,10 +76,11 @@ def _group_key(row: dict[str, Any]) -> str:
         off["horizon"] = config["horizon"]
     targets = row.get("training_targets")
     if preset is not None and targets is not None:
-        given = preset.agent.training_targets
+        given = np.asarray(preset.agent.training_targets, dtype=np.float64)
+        run = np.asarray(targets, dtype=np.float64).reshape(len(targets), -1)  # (n,) for T = 1 reads as (n, 1)
         proposing = config.get("target_proposal", base.get("target_proposal")) is not None
-        grown = proposing and len(targets) > len(given)
-        if _differs(targets[: len(given)] if grown else targets, given):
+        grown = proposing and len(run) > len(given)
+        if _differs(run[: len(given)] if grown else run, given):
             off["training_targets"] = targets
     return name + "".join(f" {k}={v}" for k, v in sorted(off.items()))
 
@@ -215,9 +216,9 @@ def _pooled_table(groups: Sequence[dict[str, Any]]) -> str:
     ]  # fmt: skip
     out = [_text_table(header, lines)]
     out.append(
-        "pooled over seeds: mean [min, max]; covered: the test targets with |tau| <= the experiment's judged "
-        "range (m; the paper's 1.2 unless the preset sets another); worst covered target: the largest cost per "
-        "step there of the seed-averaged curve (the paper's claim: <= 0.3); the last columns: seeds that meet "
-        "each criterion"
+        "pooled over seeds: mean [min, max]; covered: the test targets with |tau| up to the judged range in "
+        "the column before (m; the paper's 1.2 unless the preset sets another); worst covered target: the largest "
+        "cost per step there of the seed-averaged curve (the paper's claim: <= 0.3); the last columns: seeds "
+        "that meet each criterion"
     )
     return "\n".join(out)

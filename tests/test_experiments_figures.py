@@ -66,11 +66,14 @@ def test_filmstrip_shape_and_first_frame():
     np.testing.assert_array_equal(agent_img, img)
 
 
+FIVE = [-1.0, -0.5, 0.0, 0.5, 1.0]  # the presets' training targets
+
+
 def test_comparison_figure_draws_each_experiment_with_its_seed_range(tmp_path):
     rows = [
-        dict(results_row("cartpole-exp1", 0, 0.30, [0.9, 0.25, 0.35, 0.30, 0.9]), training_targets=[-1.0, 0.0, 1.0]),
-        dict(results_row("cartpole-exp1", 1, 0.20, [0.7, 0.35, 0.25, 0.20, 0.1]), training_targets=[-1.0, 0.0, 1.0]),
-        dict(results_row("cartpole-exp3", 0, 0.50, [0.9, 0.5, 0.5, 0.5, 0.9]), training_targets=[0.0]),
+        dict(results_row("cartpole-exp1", 0, 0.30, [0.9, 0.25, 0.35, 0.30, 0.9]), training_targets=FIVE),
+        dict(results_row("cartpole-exp1", 1, 0.20, [0.7, 0.35, 0.25, 0.20, 0.1]), training_targets=FIVE),
+        dict(results_row("cartpole-exp3", 0, 0.50, [0.9, 0.5, 0.5, 0.5, 0.9]), training_targets=FIVE),
     ]
     fig = comparison_figure(aggregate_seeds(rows))
     ax = fig.axes[0]
@@ -80,7 +83,7 @@ def test_comparison_figure_draws_each_experiment_with_its_seed_range(tmp_path):
     marks = [ln for ln in ax.get_lines() if ln.get_gid() == "train"]
     np.testing.assert_allclose(marks[0].get_xdata(), [-1.0, 0.0, 1.0])
     np.testing.assert_allclose(marks[0].get_ydata(), [0.30, 0.30, 0.25])
-    np.testing.assert_allclose(marks[1].get_xdata(), [0.0])
+    np.testing.assert_allclose(marks[1].get_xdata(), [-1.0, 0.0, 1.0])  # the training targets among the test targets
     assert len(ax.collections) == 1  # a seed band only where there are several seeds
     band = ax.collections[0].get_paths()[0].vertices
     assert band[:, 1].min() == pytest.approx(0.1) and band[:, 1].max() == pytest.approx(0.9)

@@ -89,9 +89,9 @@ def test_non_finite_objective_restores_parameters(learned, monkeypatch):
     calls = {"n": 0}
     original = SPMTPILCO.objective
 
-    def flaky(self, prop=None):
+    def flaky(self, prop=None, targets=None):
         calls["n"] += 1
-        loss, traj = original(self, prop)
+        loss, traj = original(self, prop, targets)
         return (loss * float("nan") if calls["n"] > 1 else loss), traj
 
     monkeypatch.setattr(SPMTPILCO, "objective", flaky)
@@ -109,11 +109,11 @@ def test_failed_factorisation_in_search_restores_parameters(learned, monkeypatch
     calls = {"n": 0}
     original = SPMTPILCO.objective
 
-    def breaking(self, prop=None):
+    def breaking(self, prop=None, targets=None):
         calls["n"] += 1
         if calls["n"] > 1:
             torch.linalg.cholesky(-torch.eye(2, dtype=DT))
-        return original(self, prop)
+        return original(self, prop, targets)
 
     monkeypatch.setattr(SPMTPILCO, "objective", breaking)
     with pytest.warns(RuntimeWarning, match="linear algebra failed"):
