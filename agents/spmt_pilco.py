@@ -236,14 +236,19 @@ def proposal_grid(spec: GoalEnvSpec, per_coordinate: int) -> np.ndarray:
     return np.array(keep, dtype=np.float64).reshape(-1, spec.target_dim)
 
 
+def _target_scale(spec: GoalEnvSpec, steps: int = 1) -> np.ndarray:
+    """`(T,)` one ``steps``-th of the target range per coordinate (1 where the range is a point): the unit in
+    which the curriculum's rings and the proposal's grid measure distances between targets."""
+    span = (spec.target_high - spec.target_low) / steps
+    return np.where(span > 0, span, 1.0)
+
+
 def target_rings(spec: GoalEnvSpec, targets: np.ndarray) -> np.ndarray:
     """`(n,)` ring index of each target for ``target_curriculum``: targets ranked by their distance from the
     targets' mean, measured per coordinate in units of the target range (``target_high - target_low``),
     equal distances (to 1e-9) sharing a ring; 0 is the nearest."""
     targets = np.asarray(targets, dtype=np.float64)
-    span = spec.target_high - spec.target_low
-    scale = np.where(span > 0, span, 1.0)
-    d = np.linalg.norm((targets - targets.mean(0)) / scale, axis=-1)
+    d = np.linalg.norm((targets - targets.mean(0)) / _target_scale(spec), axis=-1)
     levels = np.unique(np.round(d, 9))
     return np.searchsorted(levels, np.round(d, 9))
 
@@ -584,9 +589,8 @@ class SPMTPILCO:
         candidates = proposal_grid(spec, cfg.proposal_candidates)
         pred = self.predict_trajectory(candidates)
         sums = pred["cost_mean"].sum(-1)
-        step = (spec.target_high - spec.target_low) / (cfg.proposal_candidates - 1)
-        scale = np.where(step > 0, step, 1.0)
-        gap = np.abs(candidates[:, None, :] - self.training_targets[None]) / scale  # (m, n, T) in grid steps
+        step = _target_scale(spec, cfg.proposal_candidates - 1)
+        gap = np.abs(candidates[:, None, :] - self.training_targets[None]) / step  # (m, n, T) in grid steps
         off = (gap.max(-1) >= 0.5).all(-1)  # (m,)
         out: dict[str, Any] = {"proposal_candidates": candidates, "proposal_cost_sums": sums,
                                "proposed_target": None, "proposal_prediction": pred}
