@@ -187,9 +187,14 @@ class SPMTLynxArmEnv(gym.Env):
     ``TypeError``, a value out of range ``ValueError``.
 
     ``reset`` takes ``seed`` (``None`` or an integer >= 0) and ``options``, a dict with the keys
-    ``n_blocks`` (an integer in ``[1, max_blocks]``) and ``target`` (a tower goal, see
-    :func:`tower_goal_rule`), both optional; another key raises ``ValueError``. ``goal_spec.check_target``
-    applies the same tower-goal rule, so a learner's targets are checked before its first rollout.
+    ``n_blocks`` (an integer in ``[1, max_blocks]``), ``target`` (a tower goal, see
+    :func:`tower_goal_rule`) and ``continue_tower`` (a bool), all optional; another key raises
+    ``ValueError``. With ``continue_tower=True`` the world is not rebuilt: the block of the last episode,
+    which must have been stacked, stays where it rests as the tower's new top, and the next block starts
+    in the gripper (from a fresh start state and servo calibration), so that one tower is built block
+    after block; ``n_blocks`` and ``target``, if given, must then be those of the grown tower.
+    ``goal_spec.check_target`` applies the same tower-goal rule, so a learner's targets are checked before
+    its first rollout.
 
     ## Parts
 
@@ -330,6 +335,31 @@ class SPMTLynxArmEnv(gym.Env):
         self.grip.attach(self.scene.add_blocks(self._n_blocks, self.tower_position))
         self.scene.finish()
 
+    def _grow_tower(self, q_start: np.ndarray) -> None:
+        """The last released block becomes the tower's top; the arm at ``q_start`` `(4,)` holds the next one."""
+        block = self.scene.grow_tower(q_start, FINGER_CLOSED)
+        self.servos.teleport(q_start)
+        self.grip.close()
+        self.servos.centre_wrist_rotate()
+        self.grip.attach(block)
+
+    def _tower_to_continue(self, k: int | None) -> int:
+        """The tower height of a ``continue_tower`` reset (the current one plus the placed block); raises
+        ``ValueError`` where the last episode did not end with a stacked block or ``k`` disagrees."""
+        if not (self.scene.built and self.grip.released and self._stacked):
+            state = "no episode yet" if not self.scene.built else (
+                "its block was not released" if not self.grip.released else "its block was not stacked")
+            raise ValueError(f"continue_tower=True needs the last episode's block stacked on an intact tower "
+                             f"({state}); reset without it to build a new tower")
+        k_next = self._n_blocks + 1
+        if k_next > self.max_blocks:
+            raise ValueError(
+                f"continue_tower=True: the tower already has {k_next} blocks, max_blocks={self.max_blocks}"
+            )
+        if k is not None and k != k_next:
+            raise ValueError(f"continue_tower=True grows the tower to n_blocks={k_next}, but the options ask for {k}")
+        return k_next
+
     def _teleport_arm(self, q: np.ndarray) -> None:
         """Put the controlled joints at angles ``q`` `(4,)` (and the held block with them) without dynamics.
 
@@ -401,7 +431,9 @@ class SPMTLynxArmEnv(gym.Env):
         if self._client is None:
             raise RuntimeError("the environment is closed")
         seed = check.seed(seed)
-        options = check.options(options, ("n_blocks", "target"))
+        options = check.options(options, ("n_blocks", "target", "continue_tower"))
+        grow = options.get("continue_tower", False)
+        grow = check.flag("continue_tower", grow)
         k = options.get("n_blocks")
         if k is not None:
             n = self.max_blocks
@@ -412,12 +444,17 @@ class SPMTLynxArmEnv(gym.Env):
             if k is not None and k != k_t:
                 raise ValueError(f"target {options['target']} is the goal of n_blocks={k_t}, not {k}")
             k = k_t
+        if grow:
+            k = self._tower_to_continue(k)
         super().reset(seed=seed)
         if k is None:
             k = int(self.np_random.integers(1, self.max_blocks + 1))
         self._n_blocks = int(k)
         self.servos.calibrate(self.np_random)
-        self._build_scene(self._sample_start(self.np_random))
+        if grow:
+            self._grow_tower(self._sample_start(self.np_random))
+        else:
+            self._build_scene(self._sample_start(self.np_random))
         self.servos.simulate(0.25)  # let the tower and the arm settle
         self._goal = np.array([*self.tower_position, (self._n_blocks + 0.5) * B])
         self._time = 0.0

@@ -191,7 +191,25 @@ class LynxScene:
             self._make_block(i, [*self.tower_position, (i + 0.5) * B + 1e-4 * (i + 1)], tower_orn)
             for i in range(n_blocks)
         ]
+        self.tower_ref = [np.array([*self.tower_position, (i + 0.5) * B]) for i in range(n_blocks)]
         self.block = self._make_block(n_blocks, *self.grip_site_pose())
+        return self.block
+
+    def grow_tower(self, q_start: np.ndarray, finger_opening: float) -> int:
+        """Continue the tower: the released block, where it rests, becomes the tower's top, and a new block
+        is put on the grip site with the arm teleported to ``q_start`` `(4,)` (rad) and the fingers to
+        ``finger_opening`` (m). Returns the new block's body id (also :attr:`block`).
+
+        The world is not rebuilt: the tower keeps every displacement it has. The placed block's reference
+        position (for :meth:`tower_stands`) is where it rests now."""
+        if len(self.tower) + 1 >= len(BLOCK_COLOURS):
+            raise ValueError(f"the tower has {len(self.tower) + 1} blocks: no block is left for the gripper")
+        self.tower.append(self.block)
+        self.tower_ref.append(self.block_position())
+        self.set_arm(q_start)
+        for name in ("finger_left", "finger_right"):
+            self.p.resetJointState(self.arm, self.joints[name].index, finger_opening, physicsClientId=self.client)
+        self.block = self._make_block(len(self.tower), *self.grip_site_pose())
         return self.block
 
     def finish(self) -> None:
@@ -243,10 +261,11 @@ class LynxScene:
         return np.array(pos, dtype=np.float64)
 
     def tower_stands(self) -> bool:
-        """Whether every tower block is still within ``b / 4`` of where it was placed."""
-        for i, body in enumerate(self.tower):
+        """Whether every tower block is still within ``b / 4`` of where it was placed (a block added by
+        :meth:`grow_tower`: of where it came to rest)."""
+        for body, ref in zip(self.tower, self.tower_ref, strict=True):
             pos, _ = self.p.getBasePositionAndOrientation(body, physicsClientId=self.client)
-            if np.linalg.norm(np.subtract(pos, [*self.tower_position, (i + 0.5) * B])) > B / 4:
+            if np.linalg.norm(np.subtract(pos, ref)) > B / 4:
                 return False
         return True
 

@@ -11,9 +11,15 @@ interpolation, 6 extrapolation) and reports
 * the successful stacks: after the release the block rests on the intact tower, within ``b / 2`` of
   its axis and ``b / 4`` of the goal height (``info["stacked"]`` of the environment).
 
+The tower test (:func:`tower_test`, for policies trained on several blocks) builds whole towers with the
+one policy: on the base block it places blocks 2 to 6 one after another in one scene, each released and
+settled before the next starts in the gripper (the env's ``continue_tower`` reset), until a block fails
+to stack. A tower is complete when all five stack.
+
 :func:`evaluate_arm` writes ``results.json``, ``figures/distance.png`` and
-``figures/true_distance.png`` (the Figure 6 analog), and the same figures to TensorBoard
-(``eval/distance``, ``eval/true_distance``).
+``figures/true_distance.png`` (the Figure 6 analog) and, with the tower test, ``figures/tower_filmstrip.png``
+(the scene after each placement of the first tower), and the same to
+TensorBoard (``eval/distance``, ``eval/true_distance``, ``eval/tower_filmstrip``).
 
 :func:`affine_extrapolation` measures what any policy of the paper's class can reach at the test
 blocks: with ideal servos the held block comes to rest at ``FK(u)``, and at a fixed point ``x = tau``
@@ -37,7 +43,7 @@ from .cartpole import agent_policy
 from .presets import TEST_BLOCKS, TOWER_XY, TRAIN_BLOCKS, block_goal
 from .results import run_summary, se95, write_results
 
-__all__ = ["affine_extrapolation", "block_of", "distance_figure", "evaluate_arm"]
+__all__ = ["affine_extrapolation", "block_of", "distance_figure", "evaluate_arm", "tower_test"]
 
 log = logging.getLogger(__name__)
 
@@ -108,8 +114,52 @@ def block_of(goal) -> int:
     return int(round(float(np.asarray(goal).reshape(-1)[2]) / kin.BLOCK_SIZE + 0.5))
 
 
+def tower_test(agent, env, towers: int, seed: int, blocks: Sequence[int] = TEST_BLOCKS) -> tuple[dict, np.ndarray]:
+    """Build ``towers`` towers with ``agent``'s policy, ``blocks`` placed in order in one scene each.
+
+    Args:
+        agent: the trained agent (its goal for each block is :func:`~spmt_rl.experiments.presets.block_goal`).
+        env: an ``SPMTLynxArm-v0`` env whose ``max_blocks`` allows the last block.
+        towers: how many towers.
+        seed: seed of the towers' first resets (each later block continues the env's random stream).
+        blocks: the blocks, consecutive from 2.
+
+    Returns:
+        ``(summary, filmstrip)``: ``summary`` holds ``towers``, ``complete`` (towers whose every block stacked),
+        ``heights`` (blocks stacked per tower) and ``stacked_per_block``; ``filmstrip`` is a `(240, 320 K, 3)`
+        uint8 image of the first tower after each placement (its block released and settled).
+    """
+    import cv2
+
+    blocks = [int(j) for j in blocks]
+    if not blocks or blocks[0] != 2 or blocks != list(range(2, 2 + len(blocks))):
+        raise ValueError(f"blocks must be consecutive from 2, got {blocks}")
+    rng = np.random.default_rng(seed)
+    policy, H, scene = agent_policy(agent), agent.config.horizon, env.unwrapped.scene
+    heights, shots = [], []
+    for i in range(towers):
+        placed = 0
+        for n, block in enumerate(blocks):
+            ep = rollout(env, policy, np.array(block_goal(block)), H, seed=None if n else int(rng.integers(2**31 - 1)),
+                         reset_options={"continue_tower": True} if n else None)  # fmt: skip
+            if i == 0:
+                shots.append(scene.render_overview())
+            if not ep.final_info.get("stacked", False):
+                break
+            placed += 1
+        heights.append(placed)
+        log.info("tower %d/%d: %d of %d blocks stacked", i + 1, towers, placed, len(blocks))
+    small = [cv2.resize(f, (320, 240), interpolation=cv2.INTER_AREA) for f in shots]
+    summary = {
+        "towers": towers, "complete": int(sum(h == len(blocks) for h in heights)), "heights": heights,
+        "stacked_per_block": {f"block{j}": int(sum(h > n for h in heights)) for n, j in enumerate(blocks)},
+        "blocks": blocks,
+    }  # fmt: skip
+    return summary, np.concatenate(small, axis=1).astype(np.uint8)
+
+
 def evaluate_arm(run_dir: Path, agent, env, preset: str | None, rollouts: int, seed: int,
-                 blocks: Sequence[int] | None = None) -> dict:
+                 blocks: Sequence[int] | None = None, towers: int | None = None) -> dict:
     """Test an arm run's policy (see the module docstring); write and return ``results.json``'s contents.
 
     Args:
@@ -121,6 +171,8 @@ def evaluate_arm(run_dir: Path, agent, env, preset: str | None, rollouts: int, s
         seed: seed of the rollouts' reset seeds.
         blocks: the blocks to test; default 2..6, or for a single-target run (the per-block baseline)
             its own block only.
+        towers: towers of the tower test (:func:`tower_test`, with seed ``seed + 1``); default ``rollouts``
+            for a run trained on several blocks, 0 (no tower test) for a single-target run.
     """
     run_dir = Path(run_dir)
     trained = {tuple(np.round(t, 6)) for t in agent.training_targets}
@@ -159,5 +211,11 @@ def evaluate_arm(run_dir: Path, agent, env, preset: str | None, rollouts: int, s
                                              f"SPMT-PILCO block stacking ({label}, {rollouts} rollouts)"))
         for key, label in (("distance", "tracked"), ("true_distance", "ground truth"))
     ]  # fmt: skip
+    if towers is None:
+        towers = rollouts if len(trained) > 1 else 0
+    if towers:
+        results["towers"], strip = tower_test(agent, env, towers, seed + 1)
+        artifacts.append(("tower_filmstrip", "eval/tower_filmstrip", strip))
+        log.info("tower test: %d of %d towers complete", results["towers"]["complete"], towers)
     write_results(run_dir, results, artifacts, step=len(agent.rollouts))
     return results

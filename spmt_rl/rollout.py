@@ -59,6 +59,7 @@ def rollout(
     seed: int | None = None,
     info_keys: Sequence[str] = (),
     render: bool = False,
+    reset_options: dict | None = None,
 ) -> Episodes:
     """Roll ``policy_fn`` out for ``horizon`` steps.
 
@@ -71,6 +72,8 @@ def rollout(
         seed: the reset's seed (a vector env seeds sub-environment ``i`` with ``seed + i``).
         info_keys: ``info`` entries to record at the reset and after every step.
         render: record ``env.render()`` at the reset and after every step.
+        reset_options: further ``reset`` options beside the target (for example the arm's
+            ``continue_tower``).
 
     Returns:
         :class:`Episodes`.
@@ -95,7 +98,7 @@ def rollout(
         if tg.shape[1] == 0:
             raise ValueError("need a target")
         option = float(tg[0, 0]) if tg.shape[1] == 1 else tg[0]
-    obs, info = env.reset(seed=seed, options={"target": option})
+    obs, info = env.reset(seed=seed, options={**(reset_options or {}), "target": option})
     trace = {k: [np.atleast_1d(np.asarray(info[k], dtype=np.float64))] for k in info_keys}
     frames = [env.render()] if render else []
     states, actions, nexts, costs = [], [], [], []

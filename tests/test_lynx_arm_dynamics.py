@@ -146,8 +146,13 @@ def test_servo_imprecision():
 
 
 def stack(env, k, seed):
-    """Drive the held block onto the tower: IK to an aim point, corrected with the tracked error."""
+    """Reset to a tower of ``k`` blocks and place the held block on it (:func:`place`)."""
     obs, info = env.reset(seed=seed, options={"n_blocks": k})
+    return place(env, obs)
+
+
+def place(env, obs):
+    """Drive the held block onto the tower: IK to an aim point, corrected with the tracked error."""
     goal = obs["desired_goal"]
     aim = goal + np.array([0.0, 0.0, 0.003])  # release a few millimetres above the tower
     correction = np.zeros(3)
@@ -182,6 +187,41 @@ def test_release_drops_the_block_onto_the_tower(k):
 @pytest.mark.parametrize("k", [1, 3, 4, 5])
 def test_release_drops_the_block_onto_every_tower_height(k):
     test_release_drops_the_block_onto_the_tower(k)
+
+
+def test_continue_tower_builds_one_tower_block_after_block():
+    env = SPMTLynxArmEnv()
+    try:
+        with pytest.raises(ValueError, match="no episode yet"):
+            env.reset(options={"continue_tower": True})
+        obs, info = env.reset(seed=3, options={"n_blocks": 1})
+        placed = []
+        for k in (1, 2, 3):
+            assert info["n_blocks"] == k and not info["released"]
+            assert obs["desired_goal"][2] == pytest.approx((k + 0.5) * B)
+            goal, info = place(env, obs)
+            assert info["stacked"] and info["tower_intact"], k
+            placed.append(info["rest_position"])
+            if k < 3:
+                obs, info = env.reset(options={"continue_tower": True})
+                assert info["tower_intact"] and np.linalg.norm(obs["observation"] - env.start_position) < 2 * B
+        assert len(env.scene.tower) == 3  # blocks 1-3; block 4 lies on top of them
+        for ref, body in zip(env.scene.tower_ref[1:], env.scene.tower[1:], strict=True):
+            pos = p.getBasePositionAndOrientation(body, physicsClientId=env.scene.client)[0]
+            assert np.linalg.norm(np.subtract(pos, ref)) < 0.003  # where each placed block came to rest
+        np.testing.assert_allclose(env.scene.tower_ref[1:], placed[:2])
+        with pytest.raises(ValueError, match="grows the tower to n_blocks=4"):
+            env.reset(options={"continue_tower": True, "n_blocks": 2})
+        with pytest.raises(TypeError, match="continue_tower must be True or False"):
+            env.reset(options={"continue_tower": 1})
+        env.reset(seed=0, options={"n_blocks": 1})  # a block released away from the tower is not stacked
+        for _ in range(10):
+            info = env.step(np.zeros(4))[-1]
+        assert info["released"] and not info["stacked"]
+        with pytest.raises(ValueError, match="not stacked"):
+            env.reset(options={"continue_tower": True})
+    finally:
+        env.close()
 
 
 def test_release_time_is_configurable_and_block_falls_when_not_above_tower():
