@@ -74,7 +74,13 @@ _COMPILED = dict(compile=True)
 # Each policy search shared by two processes of one thread (two cores), the training targets split
 # between them (a single-target controller, Exp. 3, has nothing to split and runs in one process).
 _TWO_CORES = dict(search_workers=2, threads=1, **_COMPILED)
-_ARM = dict(policy="affine", policy_iters=150)
+# The arm: one torch thread (its GP and policy are small; more threads only slow runs that share the cores).
+_ARM = dict(policy="affine", policy_iters=150, threads=1)
+# A per-block controller starts from five random rollouts of its 10 trials: with absolute commands a policy
+# rollout reaches its configuration in one step, so it adds one or two informative transitions and its other
+# steps repeat them, while a random rollout adds ten. With one random rollout the model is too poor to
+# place block 4 reliably (docs/history.md).
+_ARM_BLOCK = dict(_ARM, random_rollouts=5)
 
 PRESETS: dict[str, Preset] = {
     "cartpole-single": Preset(
@@ -114,8 +120,8 @@ PRESETS: dict[str, Preset] = {
     ),
     **{
         f"arm-block{j}": Preset(
-            "SPMTLynxArm-v0", AgentConfig([list(block_goal(j))], _xi(0, 0, 0), **_ARM), trials=10,
-            description=f"per-block baseline: one affine controller for block {j}, 10 trials",
+            "SPMTLynxArm-v0", AgentConfig([list(block_goal(j))], _xi(0, 0, 0), **_ARM_BLOCK), trials=10,
+            description=f"per-block baseline: one affine controller for block {j}, 10 trials (5 random)",
         )
         for j in TEST_BLOCKS
     },
