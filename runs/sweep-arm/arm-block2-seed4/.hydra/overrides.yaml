@@ -1,0 +1,2 @@
+- experiment=arm-block2
+- seed=4

@@ -1,0 +1,2 @@
+- experiment=arm-block3
+- seed=1

@@ -1,0 +1,2 @@
+- experiment=arm-block4
+- seed=1

@@ -1,0 +1,2 @@
+- experiment=arm-block5
+- seed=2

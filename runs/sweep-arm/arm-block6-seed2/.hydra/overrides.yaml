@@ -1,0 +1,2 @@
+- experiment=arm-block6
+- seed=2

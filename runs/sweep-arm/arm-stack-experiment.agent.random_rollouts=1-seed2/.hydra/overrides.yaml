@@ -1,0 +1,3 @@
+- experiment=arm-stack
+- seed=2
+- experiment.agent.random_rollouts=1

@@ -1,0 +1,3 @@
+- experiment=arm-stack
+- seed=0
+- experiment.agent.random_rollouts=5
