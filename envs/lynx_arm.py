@@ -181,8 +181,11 @@ class SPMTLynxArmEnv(gym.Env):
     releases), ``settle_time`` (s, finite, >= 0), ``move_duration`` (s, in ``(0, 0.5]``), ``servo_noise``
     (``True``/``False``: calibration errors, backlash and jitter; False gives ideal servos), ``depth_noise``
     (``True``/``False``; False: exact depth), ``cost_width`` (m, finite, > 0), ``max_blocks`` (an integer
-    in ``[1, 5]``), ``tower_position`` (2 finite numbers, m; every goal height must be in reach) and
-    ``start_position`` (3 finite numbers, m; in reach and at least ``b / 2`` above the table). Numbers
+    in ``[1, 5]``), ``tower_position`` (2 finite numbers, m; every goal height must be in reach),
+    ``start_position`` (3 finite numbers, m; in reach and at least ``b / 2`` above the table) and
+    ``release_height`` (m, in ``[0, b / 2]``, default 0: where a learner should hold the block before the
+    release, this far above its resting goal; it is the spec's ``target_offset``, so a learner aims there,
+    while ``desired_goal``, the reward and the distances stay those of the resting goal). Numbers
     are real numbers and switches are bools (a numpy scalar of the same kind too): a wrong type raises
     ``TypeError``, a value out of range ``ValueError``.
 
@@ -220,6 +223,7 @@ class SPMTLynxArmEnv(gym.Env):
         max_blocks: int = 5,
         tower_position=(0.15, -0.06),
         start_position=(0.10, 0.08, 0.27),
+        release_height: float = 0.0,
     ):
         check.choice("render_mode", render_mode, tuple(self.metadata["render_modes"]), allow_none=True)
         check.choice("renderer", renderer, ("tiny", "egl", "auto"))
@@ -230,6 +234,7 @@ class SPMTLynxArmEnv(gym.Env):
         check.flag("servo_noise", servo_noise)
         check.flag("depth_noise", depth_noise)
         check.real("cost_width", cost_width, "a finite number > 0 (m)", lambda v: v > 0)
+        check.real("release_height", release_height, f"a finite number in [0, {B / 2}] (m)", lambda v: 0 <= v <= B / 2)
         n_max = len(BLOCK_COLOURS) - 1
         check.count("max_blocks", max_blocks, f"an integer in [1, {n_max}]", lambda v: 1 <= v <= n_max)
         tower_position = _point("tower_position", tower_position, 2, "2 numbers (x, y) in m")
@@ -243,6 +248,7 @@ class SPMTLynxArmEnv(gym.Env):
         self.release_time = None if release_time is None else float(release_time)
         self.settle_time = float(settle_time)
         self.cost_width = float(cost_width)
+        self.release_height = float(release_height)
         self.max_blocks = int(max_blocks)
         self.tower_position = tower_position
         self.start_position = start_position
@@ -267,7 +273,7 @@ class SPMTLynxArmEnv(gym.Env):
             action_bound=np.ones(4),
             target_names=("goal_x", "goal_y", "goal_z"),
             target_embedding=np.eye(3),
-            target_offset=np.zeros(3),
+            target_offset=np.array([0.0, 0.0, self.release_height]),
             goal_to_target=np.eye(3),
             cost_weight=np.eye(3),
             cost_width=self.cost_width,

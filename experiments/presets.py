@@ -81,6 +81,11 @@ _ARM = dict(policy="affine", policy_iters=150, threads=1)
 # steps repeat them, while a random rollout adds ten. With one random rollout the model is too poor to
 # place block 4 reliably (docs/history.md).
 _ARM_BLOCK = dict(_ARM, random_rollouts=5)
+# Where the block is held before the release: 8 mm above its resting goal. Aimed at the resting goal
+# itself, every downward calibration error presses the block into the tower; a scripted placer stacked
+# 3-7 of 10 there and 8-10 of 10 from 8 mm above (docs/history.md).
+RELEASE_HEIGHT = 0.008
+_ARM_RELEASE = dict(_ARM, random_rollouts=5)
 
 PRESETS: dict[str, Preset] = {
     "cartpole-single": Preset(
@@ -111,6 +116,12 @@ PRESETS: dict[str, Preset] = {
         "SPMTLynxArm-v0",
         AgentConfig([list(block_goal(j)) for j in TRAIN_BLOCKS], _xi(*(BLOCK_SIZE**2 / 4,) * 3), **_ARM),
         trials=16, description="block stacking: blocks 2, 4, 5, Xi = b^2/4 I, affine policy, 16 trials",
+    ),
+    "arm-stack-release": Preset(
+        "SPMTLynxArm-v0",
+        AgentConfig([list(block_goal(j)) for j in TRAIN_BLOCKS], _xi(*(BLOCK_SIZE**2 / 4,) * 3), **_ARM_RELEASE),
+        trials=16, env_kwargs={"release_height": RELEASE_HEIGHT},
+        description="arm-stack aiming 8 mm above each resting goal, from five random rollouts",
     ),
     "arm-stack-narrow": Preset(
         "SPMTLynxArm-v0",

@@ -67,6 +67,27 @@ def test_goal_spec(env):
         np.testing.assert_allclose(s.target_state(tau), goal)
 
 
+
+def test_release_height_moves_the_learners_aim_not_the_goal():
+    """``release_height``: the spec's target state (where a learner aims) is that far above the resting goal;
+    the observation's goal and the reported distance are still those of the resting goal."""
+    env = gym.make("SPMTLynxArm-v0", release_height=0.008).unwrapped
+    try:
+        obs, info = env.reset(seed=0, options={"n_blocks": 2})
+        goal = obs["desired_goal"]
+        np.testing.assert_allclose(goal, [0.15, -0.06, 2.5 * B])
+        s = env.goal_spec
+        np.testing.assert_allclose(s.target_state(s.target_from_goal(goal)), goal + [0, 0, 0.008])
+        assert info["distance"] == pytest.approx(np.linalg.norm(obs["observation"] - goal))
+    finally:
+        env.close()
+    for bad in (-0.001, B):
+        with pytest.raises(ValueError, match="release_height"):
+            gym.make("SPMTLynxArm-v0", release_height=bad)
+    with pytest.raises(TypeError, match="release_height"):
+        gym.make("SPMTLynxArm-v0", release_height=True)
+
+
 def test_check_env_passes_without_warnings():
     env = gym.make("SPMTLynxArm-v0").unwrapped  # has a spec, so the close check runs too
     try:

@@ -77,7 +77,11 @@ def test_every_preset_builds_a_valid_agent(name):
         assert agent.config.horizon == (p.agent.horizon or limit)
         assert agent.config.training_targets == [list(map(float, t)) for t in p.agent.training_targets]
         np.testing.assert_array_equal(agent.target_cov, p.agent.target_cov)
-        for k, v in p.env_kwargs.items():
-            assert getattr(agent.spec, k) == v
+        for k, v in p.env_kwargs.items():  # the env took the setting, and the agent's spec shows it
+            assert getattr(env.unwrapped, k) == v
+            if k == "release_height":
+                np.testing.assert_array_equal(agent.spec.target_offset, [0.0, 0.0, v])
+            else:
+                assert getattr(agent.spec, k) == v
     finally:
         env.close()
