@@ -124,8 +124,8 @@ hydra:
     - hydra.sweep.dir=runs/sweep-arm
     - hydra.mode=MULTIRUN
     task:
-    - experiment=arm-block2,arm-block3,arm-block4,arm-block5,arm-block6
-    - seed=range(5)
+    - experiment=arm-stack-release
+    - seed=range(3)
   job:
     name: sweep
     chdir: false
@@ -162,7 +162,7 @@ hydra:
       provider: schema
     output_dir: ???
     choices:
-      experiment: cartpole-exp1
+      experiment: arm-stack-release
       hydra/env: default
       hydra/callbacks: null
       hydra/job_logging: default
@@ -174,42 +174,39 @@ hydra:
       hydra/output: default
   verbose: false
 experiment:
-  env_id: SPMTCartPole-v0
+  env_id: SPMTLynxArm-v0
   agent:
     training_targets:
-    - - -1.0
-    - - -0.5
-    - - 0.0
-    - - 0.5
-    - - 1.0
+    - - 0.15
+      - -0.06
+      - 0.0645
+    - - 0.15
+      - -0.06
+      - 0.1505
+    - - 0.15
+      - -0.06
+      - 0.19349999999999998
     target_cov:
-    - - 0.010000000000000002
-      - 0.0
-      - 0.0
-      - 0.0
-    - - 0.0
-      - 0.0
+    - - 0.00046224999999999993
       - 0.0
       - 0.0
     - - 0.0
-      - 0.0
-      - 0.0
+      - 0.00046224999999999993
       - 0.0
     - - 0.0
       - 0.0
-      - 0.0
-      - 0.0
-    policy: rbf
+      - 0.00046224999999999993
+    policy: affine
     squash: sin
     num_basis: 100
     horizon: null
     seed: 0
     policy_iters: 150
-    policy_stall_rtol: 0.0001
+    policy_stall_rtol: null
     policy_stall_iters: 10
-    policy_restarts: 1
+    policy_restarts: 0
     restart_noise: 0.1
-    restart_trials: 4
+    restart_trials: null
     gp_iters: 100
     target_selection: utility
     target_curriculum: 0
@@ -218,15 +215,16 @@ experiment:
     max_training_targets: 8
     sparse_threshold: 300
     num_inducing: 300
-    random_rollouts: 1
+    random_rollouts: 5
     search_workers: 1
     threads: 1
-    compile: true
+    compile: false
     extra: {}
-  trials: 20
+  trials: 16
   independent: false
-  env_kwargs: {}
-  description: 'Experiment 1: five targets, Xi = diag(0.1^2, 0, 0, 0), 20 trials'
+  env_kwargs:
+    release_height: 0.008
+  description: arm-stack aiming 8 mm above each resting goal, from five random rollouts
   covered: 1.2
 seed: 0
 rollouts: null

@@ -1,0 +1,2 @@
+- experiment=arm-stack-release
+- seed=2
