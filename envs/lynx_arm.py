@@ -438,8 +438,7 @@ class SPMTLynxArmEnv(gym.Env):
             raise RuntimeError("the environment is closed")
         seed = check.seed(seed)
         options = check.options(options, ("n_blocks", "target", "continue_tower"))
-        grow = options.get("continue_tower", False)
-        grow = check.flag("continue_tower", grow)
+        grow = check.flag("continue_tower", options.get("continue_tower", False))
         k = options.get("n_blocks")
         if k is not None:
             n = self.max_blocks

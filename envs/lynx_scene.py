@@ -177,8 +177,7 @@ class LynxScene:
         self.q_high = np.array([self.joints[n].upper for n in kin.JOINT_NAMES])
         self.grip_link = self.joints["grip_site_joint"].index  # link index = index of its parent joint
         self.set_arm(q_start)
-        for name in ("finger_left", "finger_right"):
-            p.resetJointState(self.arm, self.joints[name].index, finger_opening, physicsClientId=c)
+        self._set_fingers(finger_opening)
 
     def add_blocks(self, n_blocks: int, tower_position: np.ndarray) -> int:
         """Stack blocks ``1..n_blocks`` at ``tower_position`` `(2,)` and put block ``n_blocks + 1`` on the
@@ -207,8 +206,7 @@ class LynxScene:
         self.tower.append(self.block)
         self.tower_ref.append(self.block_position())
         self.set_arm(q_start)
-        for name in ("finger_left", "finger_right"):
-            self.p.resetJointState(self.arm, self.joints[name].index, finger_opening, physicsClientId=self.client)
+        self._set_fingers(finger_opening)
         self.block = self._make_block(len(self.tower), *self.grip_site_pose())
         return self.block
 
@@ -247,6 +245,11 @@ class LynxScene:
         """Teleport the four controlled joints to the angles ``q`` `(4,)` (rad), without dynamics."""
         for i, qi in zip(self.ctrl_idx, q, strict=True):
             self.p.resetJointState(self.arm, i, float(qi), physicsClientId=self.client)
+
+    def _set_fingers(self, opening: float) -> None:
+        """Teleport both fingers to ``opening`` (m from the gripper axis), without dynamics."""
+        for name in ("finger_left", "finger_right"):
+            self.p.resetJointState(self.arm, self.joints[name].index, opening, physicsClientId=self.client)
 
     def grip_site_pose(self) -> tuple[tuple, tuple]:
         """World position `(3,)` and orientation (quaternion `(4,)`) of the grip site."""

@@ -132,7 +132,7 @@ def tower_test(agent, env, towers: int, seed: int, blocks: Sequence[int] = TEST_
     import cv2
 
     blocks = [int(j) for j in blocks]
-    if not blocks or blocks[0] != 2 or blocks != list(range(2, 2 + len(blocks))):
+    if not blocks or blocks != list(range(2, 2 + len(blocks))):
         raise ValueError(f"blocks must be consecutive from 2, got {blocks}")
     rng = np.random.default_rng(seed)
     policy, H, scene = agent_policy(agent), agent.config.horizon, env.unwrapped.scene

@@ -76,16 +76,21 @@ _COMPILED = dict(compile=True)
 _TWO_CORES = dict(search_workers=2, threads=1, **_COMPILED)
 # The arm: one torch thread (its GP and policy are small; more threads only slow runs that share the cores).
 _ARM = dict(policy="affine", policy_iters=150, threads=1)
-# A per-block controller starts from five random rollouts of its 10 trials: with absolute commands a policy
+# Five random rollouts first (the per-block controllers, arm-stack-release): with absolute commands a policy
 # rollout reaches its configuration in one step, so it adds one or two informative transitions and its other
-# steps repeat them, while a random rollout adds ten. With one random rollout the model is too poor to
-# place block 4 reliably (docs/history.md).
-_ARM_BLOCK = dict(_ARM, random_rollouts=5)
-# Where the block is held before the release: 8 mm above its resting goal. Aimed at the resting goal
-# itself, every downward calibration error presses the block into the tower; a scripted placer stacked
-# 3-7 of 10 there and 8-10 of 10 from 8 mm above (docs/history.md).
-RELEASE_HEIGHT = 0.008
-_ARM_RELEASE = dict(_ARM, random_rollouts=5)
+# steps repeat them, while a random rollout adds ten. With one random rollout the per-block model is too poor
+# to place block 4 reliably (docs/history.md).
+_ARM_RANDOM5 = dict(_ARM, random_rollouts=5)
+# Where arm-stack-release holds the block before the release: 8 mm above its resting goal. Aimed at the
+# resting goal itself, every downward calibration error presses the block into the tower; a scripted placer
+# stacked 3-7 of 10 there and 8-10 of 10 from 8 mm above (docs/history.md).
+_RELEASE_HEIGHT = 0.008
+
+
+def _arm_stack(**agent) -> AgentConfig:
+    """The paper's block-stacking agent: the goals of blocks 2, 4 and 5, Xi = b^2/4 I, and ``agent``."""
+    return AgentConfig([list(block_goal(j)) for j in TRAIN_BLOCKS], _xi(*(BLOCK_SIZE**2 / 4,) * 3), **agent)
+
 
 PRESETS: dict[str, Preset] = {
     "cartpole-single": Preset(
@@ -113,25 +118,20 @@ PRESETS: dict[str, Preset] = {
         description="Experiment 3: five independent single-target controllers, 10 trials each",
     ),
     "arm-stack": Preset(
-        "SPMTLynxArm-v0",
-        AgentConfig([list(block_goal(j)) for j in TRAIN_BLOCKS], _xi(*(BLOCK_SIZE**2 / 4,) * 3), **_ARM),
+        "SPMTLynxArm-v0", _arm_stack(**_ARM),
         trials=16, description="block stacking: blocks 2, 4, 5, Xi = b^2/4 I, affine policy, 16 trials",
     ),
     "arm-stack-release": Preset(
-        "SPMTLynxArm-v0",
-        AgentConfig([list(block_goal(j)) for j in TRAIN_BLOCKS], _xi(*(BLOCK_SIZE**2 / 4,) * 3), **_ARM_RELEASE),
-        trials=16, env_kwargs={"release_height": RELEASE_HEIGHT},
+        "SPMTLynxArm-v0", _arm_stack(**_ARM_RANDOM5), trials=16, env_kwargs={"release_height": _RELEASE_HEIGHT},
         description="arm-stack aiming 8 mm above each resting goal, from five random rollouts",
     ),
     "arm-stack-narrow": Preset(
-        "SPMTLynxArm-v0",
-        AgentConfig([list(block_goal(j)) for j in TRAIN_BLOCKS], _xi(*(BLOCK_SIZE**2 / 4,) * 3), **_ARM),
-        trials=16, env_kwargs={"cost_width": BLOCK_SIZE},
+        "SPMTLynxArm-v0", _arm_stack(**_ARM), trials=16, env_kwargs={"cost_width": BLOCK_SIZE},
         description="arm-stack with a cost width of b instead of 2 b",
     ),
     **{
         f"arm-block{j}": Preset(
-            "SPMTLynxArm-v0", AgentConfig([list(block_goal(j))], _xi(0, 0, 0), **_ARM_BLOCK), trials=10,
+            "SPMTLynxArm-v0", AgentConfig([list(block_goal(j))], _xi(0, 0, 0), **_ARM_RANDOM5), trials=10,
             description=f"per-block baseline: one affine controller for block {j}, 10 trials (5 random)",
         )
         for j in TEST_BLOCKS

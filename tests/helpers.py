@@ -1,8 +1,11 @@
 """Constants and plain functions shared by several test modules (the fixtures are in conftest.py)."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import torch
 
+from spmt_rl.envs import lynx_kinematics as kin
 from spmt_rl.envs.cartpole import SPMTCartPoleEnv
 
 DT = torch.float64
@@ -98,3 +101,26 @@ def results_row(preset, seed, covered, curve, **config):
         "mean_cost_between": covered + 0.01, "max_cost_covered": max(curve[1:4]),
         "generalisation": {"targets": tt, "mean_cost_per_step": curve},
     }  # fmt: skip
+
+
+class ScriptedPlacer:
+    """A hand-written arm controller with an agent's ``act`` and ``config.horizon``: inverse kinematics to an
+    aim point 3 mm above the goal, from 3 cm above it for the first three steps, corrected from the fifth
+    step on with the integrated tracked error (the servos are miscalibrated). It stacks every block."""
+
+    config = SimpleNamespace(horizon=10)
+
+    def __init__(self):
+        self.calls, self.correction = 0, np.zeros(3)
+
+    def act(self, states, targets):
+        """``(1, 4)`` action for ``states (1, 3)`` and ``targets (1, 3)``; a new episode every 10 calls."""
+        t, x = self.calls % 10, states[0]
+        self.calls += 1
+        aim = np.asarray(targets[0]) + np.array([0.0, 0.0, 0.003])  # release a few millimetres above the tower
+        if t == 0:
+            self.correction = np.zeros(3)
+        elif t >= 4:
+            self.correction = np.clip(self.correction + 0.8 * (aim - x), -0.03, 0.03)
+        above = np.array([0.0, 0.0, 0.03 if t < 3 else 0.0])  # come down from above
+        return kin.angles_to_action(kin.inverse_kinematics(aim + self.correction + above))[None]

@@ -1,14 +1,13 @@
 """The block-stacking test protocol (paper section 5.2): goals, evaluation outputs, the affine policy's reach."""
 
 import json
-from types import SimpleNamespace
 
 import gymnasium as gym
 import numpy as np
 import pytest
+from helpers import ScriptedPlacer
 
 from spmt_rl.agents.spmt_pilco import SPMTPILCO
-from spmt_rl.envs import lynx_kinematics as kin
 from spmt_rl.envs.lynx_kinematics import BLOCK_SIZE
 from spmt_rl.experiments.arm import affine_extrapolation, block_of, evaluate_arm, tower_test
 from spmt_rl.experiments.presets import TEST_BLOCKS, TRAIN_BLOCKS, block_goal
@@ -55,34 +54,13 @@ def test_evaluate_arm_writes_results_and_figures(env, tmp_path):
     assert (tmp_path / "figures" / "tower_filmstrip.png").stat().st_size > 1000
 
 
-class ScriptedStacker:
-    """A hand-written controller with the agent's ``act`` (inverse kinematics to a point above the goal for
-    three steps, then to the goal, corrected with the integrated tracked error): it stacks every block."""
-
-    config = SimpleNamespace(horizon=10)
-
-    def __init__(self):
-        self.calls, self.correction = 0, np.zeros(3)
-
-    def act(self, states, targets):
-        t, x = self.calls % 10, states[0]
-        self.calls += 1
-        aim = np.asarray(targets[0]) + np.array([0.0, 0.0, 0.003])
-        if t == 0:
-            self.correction = np.zeros(3)
-        elif t >= 4:
-            self.correction = np.clip(self.correction + 0.8 * (aim - x), -0.03, 0.03)
-        above = np.array([0.0, 0.0, 0.03 if t < 3 else 0.0])
-        return kin.angles_to_action(kin.inverse_kinematics(aim + self.correction + above))[None]
-
-
 def test_tower_test_builds_towers_block_after_block(env):
-    summary, strip = tower_test(ScriptedStacker(), env, towers=1, seed=0, blocks=(2, 3, 4))
+    summary, strip = tower_test(ScriptedPlacer(), env, towers=1, seed=0, blocks=(2, 3, 4))
     assert summary["heights"] == [3] and summary["complete"] == 1
     assert summary["stacked_per_block"] == {"block2": 1, "block3": 1, "block4": 1}
     assert strip.shape == (240, 3 * 320, 3) and strip.dtype == np.uint8
     with pytest.raises(ValueError, match="consecutive from 2"):
-        tower_test(ScriptedStacker(), env, towers=1, seed=0, blocks=(3, 4))
+        tower_test(ScriptedPlacer(), env, towers=1, seed=0, blocks=(3, 4))
 
 
 def test_single_target_run_is_evaluated_on_its_own_block(env, tmp_path):

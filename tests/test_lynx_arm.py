@@ -67,7 +67,6 @@ def test_goal_spec(env):
         np.testing.assert_allclose(s.target_state(tau), goal)
 
 
-
 def test_release_height_moves_the_learners_aim_not_the_goal():
     """``release_height``: the spec's target state (where a learner aims) is that far above the resting goal;
     the observation's goal and the reported distance are still those of the resting goal."""

@@ -3,6 +3,7 @@
 import numpy as np
 import pybullet as p
 import pytest
+from helpers import ScriptedPlacer
 
 import spmt_rl  # noqa: F401
 from spmt_rl.envs import lynx_kinematics as kin
@@ -152,16 +153,10 @@ def stack(env, k, seed):
 
 
 def place(env, obs):
-    """Drive the held block onto the tower: IK to an aim point, corrected with the tracked error."""
-    goal = obs["desired_goal"]
-    aim = goal + np.array([0.0, 0.0, 0.003])  # release a few millimetres above the tower
-    correction = np.zeros(3)
-    for t in range(10):
-        above = np.array([0.0, 0.0, 0.03 if t < 3 else 0.0])  # come down from above
-        q = kin.inverse_kinematics(aim + correction + above)
-        obs, _, _, _, info = env.step(kin.angles_to_action(q))
-        if t >= 3:  # integrate the tracked error (the servos are miscalibrated)
-            correction = np.clip(correction + 0.8 * (aim - obs["observation"]), -0.03, 0.03)
+    """Drive the held block onto the tower for one episode with :class:`~helpers.ScriptedPlacer`."""
+    goal, placer = obs["desired_goal"], ScriptedPlacer()
+    for _ in range(10):
+        obs, _, _, _, info = env.step(placer.act(obs["observation"][None], goal[None])[0])
     return goal, info
 
 
