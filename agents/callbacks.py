@@ -212,7 +212,7 @@ def log_trial(writer, agent, rec: dict[str, Any], predicted: dict[str, np.ndarra
     if agent.model.num_data:
         names = gp_input_names(agent.spec)
         ell, noise = agent.model.lengthscales.cpu().numpy(), agent.model.noise_var.cpu().numpy()
-        for a, out in enumerate(agent.spec.state_names):
+        for a, out in enumerate(agent.spec.state_names[i] for i in agent.spec.modelled_dims):
             writer.add_scalar(f"model/noise/{out}", float(noise[a]), step)
             for j, inp in enumerate(names):
                 writer.add_scalar(f"model/lengthscales/{out}/{inp}", float(ell[a, j]), step)

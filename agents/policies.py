@@ -5,7 +5,9 @@ The squash is ``sin`` (the default) or PILCO's ``gSat``, ``(9 sin v + sin 3v) / 
 
 The policy input is built from the state ``x`` and the target ``tau`` (both in state space, Eq. 11)
 by :class:`PolicyFeatures`: the non-angle dimensions of ``x``, ``[sin, cos]`` of its angles, then the
-same for ``tau - x``. For the cart-pole that is
+same for ``tau - x``, leaving out the command dimensions there (:attr:`GoalEnvSpec.command_names
+<spmt_rl.spec.GoalEnvSpec.command_names>`: a target says nothing about them, and the first half has them
+already). For the cart-pole that is
 ``(x, x_dot, theta_dot, sin t, cos t, dx, dx_dot, dtheta_dot, sin dt, cos dt)`` with ``d. = tau. - x.``.
 
 Each policy gives its pre-squash output's moments for a Gaussian input (the ``(M, V, S^{-1}C)``
@@ -46,28 +48,31 @@ class PolicyFeatures:
         names: names of the ``P`` policy-input dimensions.
         angle_dims: indices of the angles in the state.
         plain_dims: indices of the non-angle state dimensions.
+        plain_diff_dims: the non-angle dimensions of the ``tau - x`` half (the command dimensions left out).
     """
 
     def __init__(self, spec: GoalEnvSpec):
         self.spec = spec
         self.angle_dims = tuple(spec.angle_dims)
         self.plain_dims = tuple(spec.non_angle_dims)
-        part = [spec.state_names[i] for i in self.plain_dims]
-        part += [f"{f}({spec.state_names[i]})" for i in self.angle_dims for f in ("sin", "cos")]
-        self.names = tuple(part) + tuple(f"d_{n}" for n in part)
+        self.plain_diff_dims = tuple(i for i in self.plain_dims if i not in spec.command_dims)
+        trig = [f"{f}({spec.state_names[i]})" for i in self.angle_dims for f in ("sin", "cos")]
+        diff = [spec.state_names[i] for i in self.plain_diff_dims] + trig
+        self.names = tuple([spec.state_names[i] for i in self.plain_dims] + trig) + tuple(f"d_{n}" for n in diff)
 
     @property
     def dim(self) -> int:
         return len(self.names)
 
-    def _half(self, z: Tensor) -> Tensor:
+    def _half(self, z: Tensor, plain: tuple[int, ...]) -> Tensor:
         ang = z[..., list(self.angle_dims)]
         trig = torch.stack([torch.sin(ang), torch.cos(ang)], -1).flatten(-2)
-        return torch.cat([z[..., list(self.plain_dims)], trig], -1)
+        return torch.cat([z[..., list(plain)], trig], -1)
 
     def __call__(self, state: Tensor, target_state: Tensor) -> Tensor:
         """Policy inputs `(..., P)` from states `(..., D)` and state-space targets `(..., D)`."""
-        return torch.cat([self._half(state), self._half(target_state - state)], -1)
+        return torch.cat([self._half(state, self.plain_dims),
+                          self._half(target_state - state, self.plain_diff_dims)], -1)
 
 
 class Policy(nn.Module):

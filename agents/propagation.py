@@ -10,6 +10,12 @@ to the growing Gaussian ``z`` (so every cross-covariance is kept):
 5. the GP on ``[x (angles as sin/cos), u]`` -> state difference ``delta`` (full GP moment matching);
 6. ``m' = m + E[delta]``, ``S' = S + V_delta + cov[x, delta] + cov[x, delta]^T``.
 
+Where the state has command dimensions (:attr:`GoalEnvSpec.command_names
+<spmt_rl.spec.GoalEnvSpec.command_names>`, the last applied control), the GP predicts the other
+dimensions only, and step 6 is the linear map ``x'_m = x_m + delta``, ``x'_c = u`` of the joint Gaussian
+of ``[x, u, delta]``: exact, with every cross-covariance kept (``cov[u, delta]`` from the GP's solved
+cross, like ``cov[x, delta]``).
+
 The expected cost of ``x_{t+1}`` (``t = 0..H-1``; the start state's cost is excluded, as in PILCO) is
 the saturating cost on the augmented state with the target's mean as centre. All training targets
 are one leading batch dimension; there is no Python loop over targets or data.
@@ -117,6 +123,10 @@ class Propagator:
                 f"GP support has {factors.support.shape[-1]} input dims; expected {len(plain) + 2 * A + F} "
                 "(state with angles as sin/cos, then the controls)"
             )
+        modelled, commands = list(spec.modelled_dims), list(spec.command_dims)
+        if factors.beta.shape[-2] != len(modelled):
+            raise ValueError(f"GP has {factors.beta.shape[-2]} outputs; expected {len(modelled)} (the state dims "
+                             f"{[spec.state_names[i] for i in modelled]} it predicts)")
         self.gp = prepare_gp(*(t.detach() if t is not None else None for t in factors), validate=True)
         self.compile = bool(compile)
         if self.compile:  # one compiled graph for every support size N (see the module docstring)
@@ -131,10 +141,22 @@ class Propagator:
         self._trig_rep = self._trig_idx.repeat_interleave(2)  # the input angle of each trig output
         trig_x = [2 * D + j for j in range(2 * A)]
         trig_d = [2 * D + 2 * A + j for j in range(2 * A)]
-        self._policy_idx = ix(plain + trig_x + [D + i for i in plain] + trig_d)
+        self._policy_idx = ix(plain + trig_x + [D + i for i in plain if i not in commands] + trig_d)
         z2 = 2 * D + 4 * A
         self._v_idx = ix(list(range(z2, z2 + F)))  # pre-squash controls
         self._gp_idx = ix(plain + trig_x + list(range(z2 + F, z2 + 2 * F)))
+        # with command dims: x' = L [x; u; delta], L (D, D + F + E) adding delta to the modelled dims and
+        # copying u into the command dims; [x; u] are z's rows _xu_idx
+        self._commands = bool(commands)
+        if self._commands:
+            E = len(modelled)
+            L = torch.zeros(D, D + F + E, dtype=_DT, device=dev)
+            L[modelled, modelled] = 1.0
+            L[modelled, [D + F + j for j in range(E)]] = 1.0
+            L[commands, [D + j for j in range(F)]] = 1.0
+            self._next_map = L
+            self._xu_idx = ix(list(range(D)) + list(range(z2 + F, z2 + 2 * F)))
+            self._xu_sq = (self._xu_idx[:, None], self._xu_idx[None, :])
         self._aug_idx = ix(list(range(D)) + trig_x)  # the augmented state [x, sin/cos of x's angles]
         self._ang = ix(ang)
         self._v_sq = (self._v_idx[:, None], self._v_idx[None, :])
@@ -200,6 +222,12 @@ class Propagator:
         z, Z = self._append(z, Z, Mu, Vu, Z[..., vi] * ju[..., None, :])
         Zg = Z[..., gi]
         Md, Vd, Jd = gp_moments_prepared(z[..., gi], Zg[..., gi, :], self.gp, solved_cross=True)
+        if self._commands:
+            xu = self._xu_idx
+            w, W = self._append(z[..., xu], self._sub(Z, *self._xu_sq), Md, Vd, Zg[..., xu, :] @ Jd)
+            L = self._next_map
+            S_next = L @ W @ L.mT
+            return (w @ L.mT, 0.5 * (S_next + S_next.mT)) + out
         C = Zg[..., :D, :] @ Jd  # cov[x, delta]
         S_next = S + Vd + C + C.mT
         return (m + Md, 0.5 * (S_next + S_next.mT)) + out

@@ -299,7 +299,7 @@ class SPMTPILCO:
         self.target_cov = torch.tensor(self.config.target_cov, dtype=_DT, device=self.device)
         self.features = PolicyFeatures(spec)
         self.model = GPModel(
-            spec.state_dim + len(spec.angle_dims) + spec.action_dim, spec.state_dim,
+            spec.state_dim + len(spec.angle_dims) + spec.action_dim, len(spec.modelled_dims),
             sparse_threshold=self.config.sparse_threshold, num_inducing=self.config.num_inducing,
             max_iter=self.config.gp_iters, generator=self.generator, device=self.device,
         )  # fmt: skip

@@ -39,6 +39,17 @@ frame by a colour/depth block tracker, good to about 1 mm (:mod:`spmt_rl.envs.ly
 block is not seen (occluded, out of view) the last estimate is kept and ``info["tracked"]`` is False; at a
 reset it starts from ``start_position``. The world itself is :mod:`spmt_rl.envs.lynx_scene`.
 
+Observing the command
+---------------------
+With ``observe_command=True`` the observation is the block position followed by the last command sent
+(the env's :attr:`~spmt_rl.spec.GoalEnvSpec.command_names`), as a controller of the real arm knows it.
+The block then sits near ``FK(u_prev + calibration)``: the pair shows where this episode's calibration
+puts the arm, which the block position alone cannot (a learner's model sees the calibration, and a
+policy on ``[x, u_prev, tau - x]`` can correct its own error from one step to the next, like an
+integrator). At a reset the arm is sent the command of the drawn start configuration and sits where the
+episode's calibration puts it, so the block starts that far (0.2-1.4 cm) from the drawn point; the
+spec's start distribution includes that spread (:func:`command_start_moments`, sampled once when the env is made).
+
 Release
 -------
 At ``release_time`` the grip constraint is removed and the fingers open; ``settle_time`` (1 s) of
@@ -78,10 +89,44 @@ from spmt_rl.envs.lynx_servos import ServoModel
 from spmt_rl.envs.lynx_vision import BlockVision
 from spmt_rl.spec import GoalEnvSpec
 
-__all__ = ["BLOCK_COLOURS", "SPMTLynxArmEnv", "tower_goal_rule"]
+__all__ = ["BLOCK_COLOURS", "COMMAND_NAMES", "SPMTLynxArmEnv", "command_start_moments", "tower_goal_rule"]
 
 B = kin.BLOCK_SIZE
 CHI2_3DOF_95 = 7.814727903251178  # 95 % quantile of chi^2 with 3 degrees of freedom
+ACTION_NAMES = ("base", "shoulder", "elbow", "wrist")
+COMMAND_NAMES = tuple(f"command_{a}" for a in ACTION_NAMES)  #: the state's command dims (``observe_command``)
+#: the largest command a state reports: the joints' +-90 degrees in action units (a start configuration's
+#: command may lie beyond the +-1 = +-54 degrees an action can send)
+COMMAND_REACH = (np.pi / 2) / (kin.ACTION_SCALE_US * kin.RAD_PER_US)
+
+
+def command_start_moments(start_position, start_cov, servo_noise: bool = True, samples: int = 4096,
+                          seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Mean `(7,)` and covariance `(7, 7)` of the start state ``[block position, command]`` with
+    ``observe_command=True``, estimated from ``samples`` draws of the env's own start procedure (a local
+    generator seeded with ``seed``, so the estimate is a fixed function of the arguments).
+
+    A draw: the point ``p ~ N(start_position, start_cov)`` (redrawn where out of reach), its holding
+    configuration ``q`` (:func:`~spmt_rl.envs.lynx_kinematics.holding_configuration`) and nominal command
+    ``u0``; the block starts at ``FK(q + e)``, ``e`` the calibration's angle error
+    ``offset + (q - centre)(gain - 1)`` (:class:`~spmt_rl.envs.lynx_servos.ServoModel`; zero without
+    ``servo_noise``). The maps curve over the start's spread (the elbow command's mean moves by 0.04 against
+    the command of ``start_position``), so the moments are sampled rather than linearised: with 4096 draws a
+    mean is good to 1/64 of its sd.
+    """
+    rng = np.random.default_rng(seed)
+    L = np.linalg.cholesky(np.asarray(start_cov, dtype=np.float64))
+    rows = []
+    while len(rows) < samples:
+        q = kin.holding_configuration(np.asarray(start_position, dtype=np.float64) + L @ rng.standard_normal(3))
+        if q is None:
+            continue
+        e = ServoModel.OFFSET_STD * rng.standard_normal(4) + (q - kin.JOINT_CENTRE) * ServoModel.GAIN_STD \
+            * rng.standard_normal(4)
+        rows.append(np.r_[kin.forward_kinematics(q + e * servo_noise), kin.angles_to_action(q)])
+    X = np.array(rows)
+    cov = np.cov(X.T)
+    return X.mean(0), 0.5 * (cov + cov.T)
 
 
 def tower_goal_rule(target: np.ndarray, tower_position: tuple[float, float], max_blocks: int) -> str | None:
@@ -130,6 +175,10 @@ class SPMTLynxArmEnv(gym.Env):
     | `observation`   | (3,)  | tracked centre of the block in the gripper (`block_x, y, z`)    |
     | `achieved_goal` | (3,)  | the same tracked position                                      |
     | `desired_goal`  | (3,)  | where the block should rest: `b` above the topmost tower block |
+
+    With ``observe_command=True``, ``observation`` is `(7,)`: the tracked centre, then the last command sent
+    (``command_base, ..., command_wrist``: the clipped action; at a reset, the command of the start
+    configuration, which may lie beyond ``[-1, 1]``, up to the joints' +-90 degrees, +-1.67).
 
     Bounds: ``x in [-0.5, 0.6]``, ``y in [-0.5, 0.5]``, ``z in [-0.05, 0.6]``. The table frame's
     origin is on the table below the base axis, ``x`` forward, ``y`` left, ``z`` up.
@@ -185,7 +234,9 @@ class SPMTLynxArmEnv(gym.Env):
     ``start_position`` (3 finite numbers, m; in reach and at least ``b / 2`` above the table) and
     ``release_height`` (m, in ``[0, b / 2]``, default 0: where a learner should hold the block before the
     release, this far above its resting goal; it is the spec's ``target_offset``, so a learner aims there,
-    while ``desired_goal``, the reward and the distances stay those of the resting goal). Numbers
+    while ``desired_goal``, the reward and the distances stay those of the resting goal) and
+    ``observe_command`` (``True``/``False``, default False: the observation includes the last command, see
+    the module docstring). Numbers
     are real numbers and switches are bools (a numpy scalar of the same kind too): a wrong type raises
     ``TypeError``, a value out of range ``ValueError``.
 
@@ -224,6 +275,7 @@ class SPMTLynxArmEnv(gym.Env):
         tower_position=(0.15, -0.06),
         start_position=(0.10, 0.08, 0.27),
         release_height: float = 0.0,
+        observe_command: bool = False,
     ):
         check.choice("render_mode", render_mode, tuple(self.metadata["render_modes"]), allow_none=True)
         check.choice("renderer", renderer, ("tiny", "egl", "auto"))
@@ -233,6 +285,7 @@ class SPMTLynxArmEnv(gym.Env):
         check.real("move_duration", move_duration, f"a number in (0, {self.DT}] (s)", lambda v: 0 < v <= self.DT)
         check.flag("servo_noise", servo_noise)
         check.flag("depth_noise", depth_noise)
+        check.flag("observe_command", observe_command)
         check.real("cost_width", cost_width, "a finite number > 0 (m)", lambda v: v > 0)
         check.real("release_height", release_height, f"a finite number in [0, {B / 2}] (m)", lambda v: 0 <= v <= B / 2)
         n_max = len(BLOCK_COLOURS) - 1
@@ -249,6 +302,7 @@ class SPMTLynxArmEnv(gym.Env):
         self.settle_time = float(settle_time)
         self.cost_width = float(cost_width)
         self.release_height = float(release_height)
+        self.observe_command = bool(observe_command)
         self.max_blocks = int(max_blocks)
         self.tower_position = tower_position
         self.start_position = start_position
@@ -263,23 +317,31 @@ class SPMTLynxArmEnv(gym.Env):
 
         lo, hi = np.array([-0.5, -0.5, -0.05]), np.array([0.6, 0.5, 0.6])
         box = spaces.Box(lo, hi, shape=(3,), dtype=np.float64)
-        self.observation_space = spaces.Dict({"observation": box, "achieved_goal": box, "desired_goal": box})
+        c = 4 if self.observe_command else 0  # command dims after the block position
+        reach = np.full(c, COMMAND_REACH)
+        state_box = spaces.Box(np.r_[lo, -reach], np.r_[hi, reach], shape=(3 + c,), dtype=np.float64)
+        self.observation_space = spaces.Dict({"observation": state_box, "achieved_goal": box, "desired_goal": box})
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
 
+        if self.observe_command:
+            start_mean, start_cov = command_start_moments(self.start_position, self.start_cov, servo_noise)
+        else:
+            start_mean, start_cov = self.start_position, self.start_cov
         self.goal_spec = GoalEnvSpec(
-            state_names=("block_x", "block_y", "block_z"),
+            state_names=("block_x", "block_y", "block_z") + (COMMAND_NAMES if c else ()),
             angle_names=(),
-            action_names=("base", "shoulder", "elbow", "wrist"),
+            action_names=ACTION_NAMES,
             action_bound=np.ones(4),
             target_names=("goal_x", "goal_y", "goal_z"),
-            target_embedding=np.eye(3),
-            target_offset=np.array([0.0, 0.0, self.release_height]),
+            target_embedding=np.vstack([np.eye(3), np.zeros((c, 3))]),
+            target_offset=np.r_[0.0, 0.0, self.release_height, np.zeros(c)],
             goal_to_target=np.eye(3),
-            cost_weight=np.eye(3),
+            cost_weight=np.diag(np.r_[np.ones(3), np.zeros(c)]),
             cost_width=self.cost_width,
             dt=self.DT,
-            start_mean=self.start_position,
-            start_cov=self.start_cov,
+            start_mean=start_mean,
+            start_cov=start_cov,
+            command_names=COMMAND_NAMES if c else (),
             target_low=np.r_[self.tower_position, 1.5 * B],
             target_high=np.r_[self.tower_position, (self.max_blocks + 0.5) * B],
             target_rule=functools.partial(
@@ -375,6 +437,7 @@ class SPMTLynxArmEnv(gym.Env):
         self.scene.set_arm(q)
         self.servos.teleport(q)
         self.grip.follow()
+        self._command = kin.angles_to_action(q)
 
     def _sample_start(self, rng: np.random.Generator) -> np.ndarray:
         """Start configuration `(4,)`: the block at ``N(start_position, start_cov)``, resampled if out of reach."""
@@ -401,8 +464,9 @@ class SPMTLynxArmEnv(gym.Env):
         return self.scene.block_position()
 
     def _obs(self) -> dict[str, np.ndarray]:
+        state = np.r_[self._estimate, self._command] if self.observe_command else self._estimate.copy()
         return {
-            "observation": self._estimate.copy(),
+            "observation": state,
             "achieved_goal": self._estimate.copy(),
             "desired_goal": self._goal.copy(),
         }
@@ -456,10 +520,14 @@ class SPMTLynxArmEnv(gym.Env):
             k = int(self.np_random.integers(1, self.max_blocks + 1))
         self._n_blocks = int(k)
         self.servos.calibrate(self.np_random)
+        q_start = self._sample_start(self.np_random)
+        self._command = kin.angles_to_action(q_start)  # what the arm was sent to reach the start
+        if self.observe_command:  # ... and where this episode's calibration puts it
+            q_start = self.servos.calibrated_angles(self._command)
         if grow:
-            self._grow_tower(self._sample_start(self.np_random))
+            self._grow_tower(q_start)
         else:
-            self._build_scene(self._sample_start(self.np_random))
+            self._build_scene(q_start)
         self.servos.simulate(0.25)  # let the tower and the arm settle
         self._goal = np.array([*self.tower_position, (self._n_blocks + 0.5) * B])
         self._time = 0.0
@@ -475,6 +543,7 @@ class SPMTLynxArmEnv(gym.Env):
         if not self.scene.built:
             raise RuntimeError("call reset() before step()")
         a = self._check_action(action)
+        self._command = a
         self.servos.command(a, self.np_random, self.DT)
         self._time = round(self._time + self.DT, 9)
         self._track()

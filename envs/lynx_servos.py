@@ -77,14 +77,19 @@ class ServoModel:
         else:
             self.offset, self.gain, self.backlash = np.zeros(4), np.ones(4), np.zeros(4)
 
+    def calibrated_angles(self, action: np.ndarray) -> np.ndarray:
+        """Joint angles `(4,)` (rad) an action `(4,)` maps to with this episode's calibration (offset and gain;
+        no jitter, no backlash, no joint limits)."""
+        pulse = kin.PULSE_MID_US + kin.ACTION_SCALE_US * np.asarray(action, dtype=np.float64)
+        return kin.JOINT_CENTRE + (pulse - kin.PULSE_MID_US) * kin.RAD_PER_US * self.gain + self.offset
+
     def target(self, action: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Joint set-points `(4,)` (rad) the servos settle at for a clipped action `(4,)`.
 
         Applies calibration, jitter (drawn from ``rng`` when noisy) and backlash, then the joint limits;
         updates :attr:`gear`.
         """
-        pulse = kin.PULSE_MID_US + kin.ACTION_SCALE_US * action
-        q = kin.JOINT_CENTRE + (pulse - kin.PULSE_MID_US) * kin.RAD_PER_US * self.gain + self.offset
+        q = self.calibrated_angles(action)
         if self.noise:
             q = q + self.JITTER_STD * rng.standard_normal(4)
         g, h = self.gear, self.backlash  # backlash: the output follows the input with play +-h

@@ -87,9 +87,17 @@ _ARM_RANDOM5 = dict(_ARM, random_rollouts=5)
 _RELEASE_HEIGHT = 0.008
 
 
-def _arm_stack(**agent) -> AgentConfig:
-    """The paper's block-stacking agent: the goals of blocks 2, 4 and 5, Xi = b^2/4 I, and ``agent``."""
-    return AgentConfig([list(block_goal(j)) for j in TRAIN_BLOCKS], _xi(*(BLOCK_SIZE**2 / 4,) * 3), **agent)
+def _arm_stack(commands: int = 0, **agent) -> AgentConfig:
+    """The paper's block-stacking agent: the goals of blocks 2, 4 and 5, Xi = b^2/4 I on the block position
+    (and 0 on ``commands`` command dims of the state), and ``agent``."""
+    xi = _xi(*(BLOCK_SIZE**2 / 4,) * 3, *(0.0,) * commands)
+    return AgentConfig([list(block_goal(j)) for j in TRAIN_BLOCKS], xi, **agent)
+
+
+# The state holds the last servo command as well as the block (the arm env's observe_command): the model sees
+# where this episode's calibration puts the arm, and an affine policy on [x, u_prev, tau - x] can correct its
+# own miss from one step to the next (docs/history.md, block stacking).
+_OBSERVE_COMMAND = {"observe_command": True}
 
 
 PRESETS: dict[str, Preset] = {
@@ -124,6 +132,11 @@ PRESETS: dict[str, Preset] = {
     "arm-stack-release": Preset(
         "SPMTLynxArm-v0", _arm_stack(**_ARM_RANDOM5), trials=16, env_kwargs={"release_height": _RELEASE_HEIGHT},
         description="arm-stack aiming 8 mm above each resting goal, from five random rollouts",
+    ),
+    "arm-stack-command": Preset(
+        "SPMTLynxArm-v0", _arm_stack(commands=4, **_ARM_RANDOM5), trials=16,
+        env_kwargs={"release_height": _RELEASE_HEIGHT, **_OBSERVE_COMMAND},
+        description="arm-stack-release with the last servo command in the state (feedback on the calibration)",
     ),
     "arm-stack-narrow": Preset(
         "SPMTLynxArm-v0", _arm_stack(**_ARM), trials=16, env_kwargs={"cost_width": BLOCK_SIZE},

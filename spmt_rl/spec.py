@@ -17,6 +17,12 @@ Conventions
   ``c(z) = 1 - exp(-(z - z*)^T W (z - z*) / (2 w^2))`` with ``W = cost_weight`` and ``w = cost_width``.
 * The Gymnasium ``desired_goal`` observation maps to the target linearly:
   ``tau = goal_to_target @ desired_goal``.
+* *Command dimensions* (:attr:`GoalEnvSpec.command_names`, optional) are state dimensions that hold
+  the control applied at the last step: after a step they equal that step's action. An env whose
+  commands are absolute set-points (the arm's servo pulses) can report them, so that the state
+  shows where the plant sits against where it was sent. Learners take them as known: the dynamics
+  model predicts only the other dimensions (:attr:`GoalEnvSpec.modelled_dims`), and a command
+  dimension's next value is the action itself.
 """
 
 from __future__ import annotations
@@ -65,6 +71,9 @@ class GoalEnvSpec:
             target, it returns ``None`` if the env accepts it, else an error message naming ``target``.
             A module-level function (or a :func:`functools.partial` of one), so that the spec stays
             picklable; the arm's is :func:`spmt_rl.envs.lynx_arm.tower_goal_rule` (targets are tower goals).
+        command_names: the state dimensions that hold the last applied control, one per action in
+            ``action_names`` order, or ``()`` (none, the default); see the module docstring. They are
+            not angles.
     """
 
     state_names: tuple[str, ...]
@@ -83,10 +92,11 @@ class GoalEnvSpec:
     target_low: np.ndarray
     target_high: np.ndarray
     target_rule: Callable[[np.ndarray], str | None] | None = None
+    command_names: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        for name in ("state_names", "angle_names", "action_names", "target_names"):
+        for name in ("state_names", "angle_names", "action_names", "target_names", "command_names"):
             names = tuple(getattr(self, name))
             if len(set(names)) != len(names):
                 raise ValueError(f"GoalEnvSpec.{name} has duplicates: {names}")
@@ -94,6 +104,13 @@ class GoalEnvSpec:
         unknown = [a for a in self.angle_names if a not in self.state_names]
         if unknown:
             raise ValueError(f"GoalEnvSpec.angle_names {unknown} are not state names {self.state_names}")
+        if self.command_names:
+            bad = [c for c in self.command_names if c not in self.state_names or c in self.angle_names]
+            if bad or len(self.command_names) != len(self.action_names):
+                raise ValueError(
+                    f"GoalEnvSpec.command_names {self.command_names} must name {len(self.action_names)} state "
+                    f"dimensions that are not angles, one per action {self.action_names}, or be empty"
+                )
         D, F, T, A = self.state_dim, self.action_dim, self.target_dim, len(self.angle_names)
         set_(self, "action_bound", _frozen(self.action_bound, (F,), "action_bound"))
         if np.any(self.action_bound <= 0):
@@ -153,6 +170,16 @@ class GoalEnvSpec:
     def non_angle_dims(self) -> tuple[int, ...]:
         """Indices of the state dimensions that are not angles, in state order."""
         return tuple(i for i, n in enumerate(self.state_names) if n not in self.angle_names)
+
+    @property
+    def command_dims(self) -> tuple[int, ...]:
+        """Indices of the command dimensions in the state vector, in action order (empty: none)."""
+        return tuple(self.state_names.index(c) for c in self.command_names)
+
+    @property
+    def modelled_dims(self) -> tuple[int, ...]:
+        """Indices of the state dimensions a dynamics model predicts: all but the command dimensions."""
+        return tuple(i for i in range(self.state_dim) if i not in self.command_dims)
 
     @property
     def augmented_names(self) -> tuple[str, ...]:

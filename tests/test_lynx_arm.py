@@ -295,3 +295,68 @@ def test_reset_target_option_selects_the_tower():
             env.reset(options={"target": [0.15, -0.06, 3.5 * b], "n_blocks": 2})
     finally:
         env.close()
+
+
+# ----------------------------------------------------------------------------- observe_command
+def test_observe_command_reports_the_last_command():
+    """The observation ends with the command sent: the start configuration's at a reset, then the clipped
+    action; the spec names those dims as commands, so that a learner's dataset takes them as known."""
+    from spmt_rl.data import transition_dataset
+    from spmt_rl.envs.lynx_arm import COMMAND_NAMES, COMMAND_REACH
+
+    env = gym.make("SPMTLynxArm-v0", observe_command=True)
+    try:
+        s = env.unwrapped.goal_spec
+        assert s.state_names[3:] == COMMAND_NAMES and s.command_dims == (3, 4, 5, 6) and s.modelled_dims == (0, 1, 2)
+        np.testing.assert_array_equal(s.cost_weight, np.diag([1.0, 1, 1, 0, 0, 0, 0]))
+        np.testing.assert_array_equal(s.target_state(np.array([0.15, -0.06, 2.5 * B]))[3:], np.zeros(4))
+        obs, _ = env.reset(seed=3, options={"n_blocks": 2})
+        assert obs["observation"].shape == (7,) and obs["achieved_goal"].shape == (3,)
+        np.testing.assert_array_equal(obs["observation"][:3], obs["achieved_goal"])
+        assert np.all(np.abs(obs["observation"][3:]) <= COMMAND_REACH)
+        rng = np.random.default_rng(0)
+        S, A, S1 = [], [], []
+        for _ in range(4):
+            a = rng.uniform(-1.2, 1.2, 4)
+            nxt, *_ = env.step(a)
+            np.testing.assert_array_equal(nxt["observation"][3:], np.clip(a, -1, 1))
+            S.append(obs["observation"]), A.append(np.clip(a, -1, 1)), S1.append(nxt["observation"])
+            obs = nxt
+        X, Y = transition_dataset(np.array(S), np.array(A), np.array(S1), s)
+        assert X.shape == (4, 11) and Y.shape == (4, 3)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            check_env(env.unwrapped, skip_render_check=True)
+    finally:
+        env.close()
+    with pytest.raises(TypeError, match="observe_command"):
+        gym.make("SPMTLynxArm-v0", observe_command=1)
+
+
+def test_observe_command_start_moments_match_sampling():
+    """The spec's start moments (:func:`command_start_moments`, 4096 draws) against 20000 independent draws
+    of the start as the env makes it, and against the env's own resets. Tolerances: 4 standard errors of
+    the 4096-draw mean, sds within 5 % (the error of a 4096-draw sd is 1.1 %), correlations within 0.05."""
+    from spmt_rl.envs.lynx_arm import command_start_moments
+
+    env = SPMTLynxArmEnv(observe_command=True)
+    try:
+        mean, cov = env.goal_spec.start_mean, env.goal_spec.start_cov
+        p0, S = env.start_position, env.start_cov
+        resets = np.array([env.reset(seed=50 + i, options={"n_blocks": 1})[0]["observation"] for i in range(12)])
+    finally:
+        env.close()
+    m_ref, c_ref = command_start_moments(p0, S)
+    np.testing.assert_array_equal(mean, m_ref)
+    np.testing.assert_array_equal(cov, c_ref)
+    m2, c2 = command_start_moments(p0, S, samples=20000, seed=1)
+    sd, sd2 = np.sqrt(np.diag(cov)), np.sqrt(np.diag(c2))
+    assert np.all(np.abs(mean - m2) < 4 * sd / np.sqrt(4096))
+    np.testing.assert_allclose(sd, sd2, rtol=0.05)
+    np.testing.assert_allclose(cov / np.outer(sd, sd), c2 / np.outer(sd2, sd2), atol=0.05)
+    # the env's resets (tracked positions, 12 of them) lie in that distribution
+    z = (resets - mean) / sd
+    assert np.all(np.abs(z.mean(0)) < 4 / np.sqrt(len(resets))) and np.all(np.abs(z) < 4.5)
+    # without servo noise the block's spread is the drawn point's alone
+    _, c0 = command_start_moments(p0, S, servo_noise=False)
+    assert np.all(np.diag(c0)[:3] < np.diag(cov)[:3]) and np.allclose(np.diag(c0)[:3], np.diag(S), rtol=0.1)
