@@ -17,7 +17,9 @@ of ``[x, u, delta]``: exact, with every cross-covariance kept (``cov[u, delta]``
 cross, like ``cov[x, delta]``).
 
 The expected cost of ``x_{t+1}`` (``t = 0..H-1``; the start state's cost is excluded, as in PILCO) is
-the saturating cost on the augmented state with the target's mean as centre. All training targets
+the saturating cost on the augmented state with the target's mean as centre. With ``target_offsets``
+(an approach schedule), step ``t`` aims at ``tau + o_t``: the policy's target and the cost centre of
+``x_{t+1}`` both move by ``o_t`` (a constant per step, so every formula stays exact). All training targets
 are one leading batch dimension; there is no Python loop over targets or data.
 
 Speed (``benchmarks/bench_propagation.py``): the step is written against the transforms'
@@ -103,11 +105,13 @@ class Propagator:
             (zeros allowed). It is not checked again here.
         horizon: ``H`` steps.
         compile: run the steps of :meth:`__call__` through ``torch.compile`` (see the module docstring).
+        target_offsets: `(H, D)` state-space offsets added to the targets at each step (the agent's
+            approach schedule), or None (the targets stay put).
     """
 
     def __init__(
         self, spec: GoalEnvSpec, policy: Policy, factors: GPFactors, target_cov: Tensor, horizon: int,
-        compile: bool = False,
+        compile: bool = False, target_offsets: Tensor | None = None,
     ):
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
@@ -128,6 +132,13 @@ class Propagator:
             raise ValueError(f"GP has {factors.beta.shape[-2]} outputs; expected {len(modelled)} (the state dims "
                              f"{[spec.state_names[i] for i in modelled]} it predicts)")
         self.gp = prepare_gp(*(t.detach() if t is not None else None for t in factors), validate=True)
+        self.target_offsets = None
+        if target_offsets is not None:
+            off = torch.as_tensor(target_offsets, dtype=_DT, device=dev)
+            if off.shape != (self.horizon, D) or not bool(torch.isfinite(off).all()):
+                raise ValueError(f"target_offsets must be finite, of shape ({self.horizon}, {D}); "
+                                 f"got {tuple(off.shape)}")
+            self.target_offsets = off
         self.compile = bool(compile)
         if self.compile:  # one compiled graph for every support size N (see the module docstring)
             mark_support_dynamic(self.gp)
@@ -254,21 +265,23 @@ class Propagator:
         B, D = xi.shape
         m = _as_f64(start_mean, self.device).expand(B, D)
         S = _as_f64(start_cov, self.device).expand(B, D, D)
-        centre = self.cost_centre(xi)
+        off = self.target_offsets
+        aims = [xi] * self.horizon if off is None else [xi + off[t] for t in range(self.horizon)]
+        centres = [self.cost_centre(xi)] * self.horizon if off is None else [self.cost_centre(a) for a in aims]
         pol = self.policy.moments_fn()
         step = self._step_fn()
         means, covs, ecs, vcs = [m], [S], [], []
         with _compile_settings() if self.compile else contextlib.nullcontext():
             for t in range(self.horizon):
                 if t == 0:
-                    m, S = step(m, S, xi, pol)
-                else:  # the step also gives the cost of its start state x_t
-                    m, S, ec, vc = step(m, S, xi, pol, centre)
+                    m, S = step(m, S, aims[0], pol)
+                else:  # the step also gives the cost of its start state x_t, reached aiming at step t - 1's aim
+                    m, S, ec, vc = step(m, S, aims[t], pol, centres[t - 1])
                     ecs.append(ec)
                     vcs.append(vc)
                 means.append(m)
                 covs.append(S)
-        ec, vc = self.cost(m, S, centre)
+        ec, vc = self.cost(m, S, centres[-1])
         ecs.append(ec)
         vcs.append(vc)
         return Trajectory(

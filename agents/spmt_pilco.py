@@ -91,6 +91,13 @@ class AgentConfig:
             (:meth:`SPMTPILCO.active_targets`). One policy learned near the centre, then stretched
             outwards, keeps one swing-up direction across the targets. Rollouts go to the active targets;
             ``target_proposal`` starts once all are in.
+        approach_offset: `(T,)` offset in target coordinates that the policy aims at, on top of the target,
+            for the first ``approach_steps`` steps of every rollout and prediction (an approach schedule:
+            the arm holds the block above the tower before it places it, so that the first, coarsest move
+            cannot press it into the tower); None: no schedule. The cost of the state a step reaches is
+            measured from that step's aim, so the objective asks for the approach too. The shifted aims
+            need not be targets the env admits (they are never reset targets).
+        approach_steps: steps aimed at ``target + approach_offset`` (0: none; fewer than the horizon).
         proposal_candidates: candidate targets per target coordinate (a grid over the target range, the
             points the env admits; ``proposal_candidates ** T`` predictions per trial).
         max_training_targets: the most training targets ``target_proposal`` may grow the list to.
@@ -128,6 +135,8 @@ class AgentConfig:
     target_selection: str = "utility"
     target_curriculum: int = 0
     target_proposal: str | None = None
+    approach_offset: list[float] | None = None
+    approach_steps: int = 0
     proposal_candidates: int = 13
     max_training_targets: int = 8
     sparse_threshold: int = 300
@@ -201,6 +210,24 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
         if len(proposal_grid(spec, cfg.proposal_candidates)) == 0:
             raise ValueError(f"target_proposal: none of the {cfg.proposal_candidates}-point grid's targets over "
                              f"[{spec.target_low.tolist()}, {spec.target_high.tolist()}] is admissible in this env")
+    offset = cfg.approach_offset
+    if isinstance(cfg.approach_steps, bool) or not isinstance(cfg.approach_steps, int | np.integer) \
+            or not 0 <= cfg.approach_steps < horizon:
+        raise ValueError(f"approach_steps must be an integer in [0, {horizon}) (the horizon), "
+                         f"got {cfg.approach_steps!r}")
+    if (offset is None) != (cfg.approach_steps == 0):
+        raise ValueError("approach_offset and approach_steps go together: both set (an offset and at least one "
+                         f"step) or neither; got {offset!r} and {cfg.approach_steps!r}")
+    if offset is not None:
+        try:
+            offset = np.asarray(offset, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise ValueError(f"approach_offset must be {spec.target_dim} real numbers, got {cfg.approach_offset!r}") \
+                from None
+        if offset.shape != (spec.target_dim,) or not np.all(np.isfinite(offset)) or has_bool(cfg.approach_offset):
+            raise ValueError(f"approach_offset must be {spec.target_dim} finite real numbers {spec.target_names}, "
+                             f"got {cfg.approach_offset!r}")
+        offset = offset.tolist()
     if cfg.threads is not None:
         _positive_int("threads", cfg.threads)
     if not isinstance(cfg.compile, bool):
@@ -217,7 +244,13 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
             or not cfg.restart_noise >= 0:
         raise ValueError("policy_restarts and restart_noise must be >= 0, got "
                          f"{cfg.policy_restarts} and {cfg.restart_noise}")  # fmt: skip
-    return replace(cfg, training_targets=targets.tolist(), target_cov=xi.tolist(), horizon=horizon, seed=int(cfg.seed))
+    return replace(cfg, training_targets=targets.tolist(), target_cov=xi.tolist(), horizon=horizon, seed=int(cfg.seed),
+                   approach_offset=offset, approach_steps=int(cfg.approach_steps))
+
+
+def has_bool(v) -> bool:
+    """Whether ``v`` is a bool or a (nested) list/tuple holding one (numpy would silently take it as 1.0)."""
+    return isinstance(v, bool | np.bool_) or (isinstance(v, list | tuple) and any(has_bool(e) for e in v))
 
 
 def proposal_grid(spec: GoalEnvSpec, per_coordinate: int) -> np.ndarray:
@@ -325,6 +358,17 @@ class SPMTPILCO:
         return np.asarray(self.config.training_targets, dtype=np.float64)
 
     @property
+    def target_offsets(self) -> np.ndarray | None:
+        """`(H, T)` offset of the policy's aim from the target at each step (the approach schedule of
+        :class:`AgentConfig`), or None without one."""
+        cfg = self.config
+        if cfg.approach_offset is None:
+            return None
+        off = np.zeros((cfg.horizon, self.spec.target_dim))
+        off[: cfg.approach_steps] = cfg.approach_offset
+        return off
+
+    @property
     def target_states(self) -> torch.Tensor:
         """`(n, D)` state-space images of the training targets."""
         return torch.as_tensor(self.spec.target_state(self.training_targets), dtype=_DT, device=self.device)
@@ -342,6 +386,9 @@ class SPMTPILCO:
     # ----------------------------------------------------------------- acting
     def act(self, state, target) -> np.ndarray:
         """Deterministic action `(F,)` (or `(B, F)`) for states `(D,)`/`(B, D)` and targets `(T,)`/`(B, T)`.
+
+        A target may lie beyond the env's range by up to the approach offset (rollouts show the policy its
+        approach aims, ``target + approach_offset``).
 
         Raises:
             ValueError: a state or target of the wrong size, with NaN/inf, or a target out of range.
@@ -364,9 +411,12 @@ class SPMTPILCO:
                              f"({spec.target_dim},) or (B, {spec.target_dim}); got {x.shape} and {t.shape}")
         if not np.all(np.isfinite(x)):
             raise ValueError(f"state (the observation) holds NaN or inf: {x.tolist() if x.size < 20 else '...'}")
-        if not np.all(np.isfinite(t)) or np.any(t < spec.target_low) or np.any(t > spec.target_high):
-            raise ValueError(f"target must be finite and within [{spec.target_low.tolist()}, "
-                             f"{spec.target_high.tolist()}], got {t.tolist() if t.size < 20 else '...'}")
+        off = np.zeros(spec.target_dim) if self.config.approach_offset is None else \
+            np.array(self.config.approach_offset)
+        lo, hi = spec.target_low + np.minimum(off, 0), spec.target_high + np.maximum(off, 0)
+        if not np.all(np.isfinite(t)) or np.any(t < lo) or np.any(t > hi):
+            raise ValueError(f"target must be finite and within [{lo.tolist()}, {hi.tolist()}], got "
+                             f"{t.tolist() if t.size < 20 else '...'}")
         return x, t
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
@@ -400,8 +450,11 @@ class SPMTPILCO:
 
     # ----------------------------------------------------------------- learning
     def _propagator(self, compile: bool = False) -> Propagator:
+        off = self.target_offsets
+        if off is not None:  # target coordinates -> state space (the embedding is linear)
+            off = torch.as_tensor(off @ self.spec.target_embedding.T, dtype=_DT, device=self.device)
         return Propagator(self.spec, self.policy, self.model.factors(), self.target_cov, self.config.horizon,
-                          compile=compile)
+                          compile=compile, target_offsets=off)
 
     def _rollout(self, target: np.ndarray, random_actions: bool) -> dict[str, np.ndarray]:
         seed = int(self.np_rng.integers(2**31 - 1))
@@ -412,7 +465,7 @@ class SPMTPILCO:
                 return self.np_rng.uniform(-1, 1, size=(len(states), F)) * bound
         else:
             policy_fn = self.act
-        ep = rollout(self.env, policy_fn, target, self.config.horizon, seed=seed)
+        ep = rollout(self.env, policy_fn, target, self.config.horizon, seed=seed, target_offsets=self.target_offsets)
         return {
             "states": ep.states[0], "actions": ep.actions[0], "next_states": ep.next_states[0],
             "costs": ep.costs[0], "target": np.asarray(target, dtype=np.float64),

@@ -93,7 +93,7 @@ def _serve(conn, threads: int) -> None:
             if msg[0] == "setup":
                 state = msg[1]
                 prop = Propagator(state["spec"], state["policy"], state["factors"], state["target_cov"],
-                                  state["horizon"], compile=state["compile"])
+                                  state["horizon"], compile=state["compile"], target_offsets=state["target_offsets"])
                 params = [p for p in state["policy"].parameters() if p.requires_grad]
                 _put(conn, ("ok",))
             else:
@@ -169,6 +169,7 @@ class ObjectiveWorkers:
             self._send(conn, ("setup", {
                 "spec": prop.spec, "policy": prop.policy, "factors": factors,
                 "target_cov": prop.target_cov, "horizon": prop.horizon, "compile": prop.compile,
+                "target_offsets": prop.target_offsets,
                 "start_mean": start_mean, "start_cov": start_cov, "targets": targets[part].clone(),
             }))  # fmt: skip
         for conn in self._active:

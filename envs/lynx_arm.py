@@ -50,6 +50,13 @@ integrator). At a reset the arm is sent the command of the drawn start configura
 episode's calibration puts it, so the block starts that far (0.2-1.4 cm) from the drawn point; the
 spec's start distribution includes that spread (:func:`command_start_moments`, sampled once when the env is made).
 
+The command also shows the gripper's pitch, which the block position leaves free (four servos, three
+coordinates): nominally ``shoulder + elbow + wrist`` is the gripper's angle from vertical, pointing down
+at ``u_1 + u_2 + u_3 = 0``. A block released from a tilted gripper lands on an edge and falls off a tall
+tower. With ``level_weight = l > 0`` the spec's cost (the learner's) adds ``(l * pitch)^2`` to the
+squared distance, ``pitch = 0.94 (u_1 + u_2 + u_3)`` rad the commanded tilt from pointing down: a tilt
+of 10 degrees costs like ``0.17 l`` of distance. The env's reward and ``info["cost"]`` stay the distance's.
+
 Release
 -------
 At ``release_time`` the grip constraint is removed and the fingers open; ``settle_time`` (1 s) of
@@ -236,7 +243,8 @@ class SPMTLynxArmEnv(gym.Env):
     release, this far above its resting goal; it is the spec's ``target_offset``, so a learner aims there,
     while ``desired_goal``, the reward and the distances stay those of the resting goal) and
     ``observe_command`` (``True``/``False``, default False: the observation includes the last command, see
-    the module docstring). Numbers
+    the module docstring) and ``level_weight`` (m per rad, finite, >= 0, default 0; needs
+    ``observe_command``: the spec's cost asks for a gripper pointing down, see the module docstring). Numbers
     are real numbers and switches are bools (a numpy scalar of the same kind too): a wrong type raises
     ``TypeError``, a value out of range ``ValueError``.
 
@@ -276,6 +284,7 @@ class SPMTLynxArmEnv(gym.Env):
         start_position=(0.10, 0.08, 0.27),
         release_height: float = 0.0,
         observe_command: bool = False,
+        level_weight: float = 0.0,
     ):
         check.choice("render_mode", render_mode, tuple(self.metadata["render_modes"]), allow_none=True)
         check.choice("renderer", renderer, ("tiny", "egl", "auto"))
@@ -286,6 +295,10 @@ class SPMTLynxArmEnv(gym.Env):
         check.flag("servo_noise", servo_noise)
         check.flag("depth_noise", depth_noise)
         check.flag("observe_command", observe_command)
+        check.real("level_weight", level_weight, "a finite number >= 0 (m per rad)", lambda v: v >= 0)
+        if level_weight and not observe_command:
+            raise ValueError(f"level_weight={level_weight} needs observe_command=True: the pitch is read from the "
+                             "commands in the state")
         check.real("cost_width", cost_width, "a finite number > 0 (m)", lambda v: v > 0)
         check.real("release_height", release_height, f"a finite number in [0, {B / 2}] (m)", lambda v: 0 <= v <= B / 2)
         n_max = len(BLOCK_COLOURS) - 1
@@ -303,6 +316,7 @@ class SPMTLynxArmEnv(gym.Env):
         self.cost_width = float(cost_width)
         self.release_height = float(release_height)
         self.observe_command = bool(observe_command)
+        self.level_weight = float(level_weight)
         self.max_blocks = int(max_blocks)
         self.tower_position = tower_position
         self.start_position = start_position
@@ -336,7 +350,7 @@ class SPMTLynxArmEnv(gym.Env):
             target_embedding=np.vstack([np.eye(3), np.zeros((c, 3))]),
             target_offset=np.r_[0.0, 0.0, self.release_height, np.zeros(c)],
             goal_to_target=np.eye(3),
-            cost_weight=np.diag(np.r_[np.ones(3), np.zeros(c)]),
+            cost_weight=self._cost_weight(c),
             cost_width=self.cost_width,
             dt=self.DT,
             start_mean=start_mean,
@@ -356,6 +370,15 @@ class SPMTLynxArmEnv(gym.Env):
         self.vision.use_renderer(self.scene.renderer)
         self.servos = ServoModel(self.scene, noise=servo_noise, move_duration=move_duration)
         self.grip = Grip(self.scene)
+
+    def _cost_weight(self, c: int) -> np.ndarray:
+        """The spec's cost weight: the block position's squared distance, plus with commands in the state
+        ``(level_weight * pitch)^2``, ``pitch = s (u_1 + u_2 + u_3)`` (``s`` rad per unit command)."""
+        W = np.diag(np.r_[np.ones(3), np.zeros(c)])
+        if c:
+            v = np.r_[0.0, 1.0, 1.0, 1.0] * self.level_weight * kin.ACTION_SCALE_US * kin.RAD_PER_US
+            W[3:, 3:] = np.outer(v, v)
+        return W
 
     # ------------------------------------------------------------------ components
     @property

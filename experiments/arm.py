@@ -141,7 +141,8 @@ def tower_test(agent, env, towers: int, seed: int, blocks: Sequence[int] = TEST_
         placed = 0
         for n, block in enumerate(blocks):
             ep = rollout(env, policy, np.array(block_goal(block)), H, seed=None if n else int(rng.integers(2**31 - 1)),
-                         reset_options={"continue_tower": True} if n else None)  # fmt: skip
+                         reset_options={"continue_tower": True} if n else None,
+                         target_offsets=getattr(agent, "target_offsets", None))  # fmt: skip
             if i == 0:
                 shots.append(scene.render_overview())
             if not ep.final_info.get("stacked", False):
@@ -184,7 +185,8 @@ def evaluate_arm(run_dir: Path, agent, env, preset: str | None, rollouts: int, s
     per_block = {}
     for block in blocks:
         goal = np.array(block_goal(block))
-        eps = [rollout(env, policy, goal, H, seed=int(rng.integers(2**31 - 1)), info_keys=("distance", "true_distance"))
+        eps = [rollout(env, policy, goal, H, seed=int(rng.integers(2**31 - 1)), info_keys=("distance", "true_distance"),
+                       target_offsets=getattr(agent, "target_offsets", None))
                for _ in range(rollouts)]  # fmt: skip
         dist = np.concatenate([e.info["distance"] for e in eps])  # (R, H + 1)
         true_dist = np.concatenate([e.info["true_distance"] for e in eps])

@@ -94,10 +94,14 @@ def _arm_stack(commands: int = 0, **agent) -> AgentConfig:
     return AgentConfig([list(block_goal(j)) for j in TRAIN_BLOCKS], xi, **agent)
 
 
-# The state holds the last servo command as well as the block (the arm env's observe_command): the model sees
-# where this episode's calibration puts the arm, and an affine policy on [x, u_prev, tau - x] can correct its
-# own miss from one step to the next (docs/history.md, block stacking).
-_OBSERVE_COMMAND = {"observe_command": True}
+# arm-tower: the state holds the last servo command as well as the block (the arm env's observe_command), so
+# the model sees where this episode's calibration puts the arm and an affine policy on [x, u_prev, tau - x]
+# can correct its own miss from one step to the next; the learner's cost asks for a level gripper
+# (level_weight = b: a block released from a tilted gripper falls off a tall tower); the first two steps aim
+# 3 cm above the place target, so that the first, coarsest move cannot press the block into the tower; the
+# block is released 8 mm above its resting goal (docs/history.md, block stacking).
+_TOWER_ENV = {"release_height": _RELEASE_HEIGHT, "observe_command": True, "level_weight": BLOCK_SIZE}
+_APPROACH = dict(approach_offset=[0.0, 0.0, 0.03], approach_steps=2)
 
 
 PRESETS: dict[str, Preset] = {
@@ -133,10 +137,10 @@ PRESETS: dict[str, Preset] = {
         "SPMTLynxArm-v0", _arm_stack(**_ARM_RANDOM5), trials=16, env_kwargs={"release_height": _RELEASE_HEIGHT},
         description="arm-stack aiming 8 mm above each resting goal, from five random rollouts",
     ),
-    "arm-stack-command": Preset(
-        "SPMTLynxArm-v0", _arm_stack(commands=4, **_ARM_RANDOM5), trials=16,
-        env_kwargs={"release_height": _RELEASE_HEIGHT, **_OBSERVE_COMMAND},
-        description="arm-stack-release with the last servo command in the state (feedback on the calibration)",
+    "arm-tower": Preset(
+        "SPMTLynxArm-v0", _arm_stack(commands=4, **_ARM_RANDOM5, **_APPROACH), trials=16, env_kwargs=_TOWER_ENV,
+        description="tower building: arm-stack-release with the last servo command in the state, a level "
+                    "gripper and an approach from 3 cm above",
     ),
     "arm-stack-narrow": Preset(
         "SPMTLynxArm-v0", _arm_stack(**_ARM), trials=16, env_kwargs={"cost_width": BLOCK_SIZE},

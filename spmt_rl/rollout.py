@@ -5,7 +5,9 @@ A *policy function* maps a batch of states and targets to actions::
     policy_fn(states (B, D), targets (B, T)) -> actions (B, F)      # numpy, float64
 
 The loop feeds it the env's ``observation`` (noisy, as a real controller would see it) and the
-target each rollout was reset with. A single Gymnasium env is a batch of one: ``B = 1``, the action
+target each rollout was reset with (plus, with ``target_offsets``, that step's offset: an approach
+schedule, where the policy aims elsewhere for the first steps while the env's goal stays put).
+A single Gymnasium env is a batch of one: ``B = 1``, the action
 is passed as a float32 ``(F,)`` array, and the rollout ends early if the env terminates or
 truncates. A vector env (``gymnasium.vector.VectorEnv``) runs ``B = num_envs`` rollouts in lock
 step; it must run the whole horizon without any sub-environment ending.
@@ -60,6 +62,7 @@ def rollout(
     info_keys: Sequence[str] = (),
     render: bool = False,
     reset_options: dict | None = None,
+    target_offsets=None,
 ) -> Episodes:
     """Roll ``policy_fn`` out for ``horizon`` steps.
 
@@ -74,12 +77,14 @@ def rollout(
         render: record ``env.render()`` at the reset and after every step.
         reset_options: further ``reset`` options beside the target (for example the arm's
             ``continue_tower``).
+        target_offsets: `(horizon, T)` offsets added to the targets the policy sees at each step (the
+            env is reset with the targets themselves), or None.
 
     Returns:
         :class:`Episodes`.
 
     Raises:
-        ValueError: a horizon below 1, or targets of the wrong size.
+        ValueError: a horizon below 1, or targets or target offsets of the wrong size.
         RuntimeError: a sub-environment of a vector env ended before ``horizon`` steps.
     """
     H = int(horizon)
@@ -98,6 +103,12 @@ def rollout(
         if tg.shape[1] == 0:
             raise ValueError("need a target")
         option = float(tg[0, 0]) if tg.shape[1] == 1 else tg[0]
+    if target_offsets is None:
+        aims = np.zeros((H, tg.shape[1]))
+    else:
+        aims = np.asarray(target_offsets, dtype=np.float64)
+        if aims.shape != (H, tg.shape[1]) or not np.all(np.isfinite(aims)):
+            raise ValueError(f"target_offsets must be finite, of shape ({H}, {tg.shape[1]}); got {aims.shape}")
     obs, info = env.reset(seed=seed, options={**(reset_options or {}), "target": option})
     trace = {k: [np.atleast_1d(np.asarray(info[k], dtype=np.float64))] for k in info_keys}
     frames = [env.render()] if render else []
@@ -105,7 +116,7 @@ def rollout(
     for t in range(H):
         x = np.asarray(obs["observation"])
         xb = x if vector else x[None]
-        u = np.asarray(policy_fn(xb, tg))
+        u = np.asarray(policy_fn(xb, tg + aims[t]))
         obs, _, terminated, truncated, info = env.step(u.reshape(B, -1) if vector else u.reshape(-1).astype(np.float32))
         states.append(xb)
         actions.append(u.reshape(len(xb), -1))

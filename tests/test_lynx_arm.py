@@ -360,3 +360,26 @@ def test_observe_command_start_moments_match_sampling():
     # without servo noise the block's spread is the drawn point's alone
     _, c0 = command_start_moments(p0, S, servo_noise=False)
     assert np.all(np.diag(c0)[:3] < np.diag(cov)[:3]) and np.allclose(np.diag(c0)[:3], np.diag(S), rtol=0.1)
+
+
+def test_level_weight_costs_the_commanded_gripper_pitch():
+    """With ``level_weight = l`` the spec's cost adds ``(l * pitch)^2``, ``pitch`` the commanded tilt from
+    pointing down, ``0.94 (u_1 + u_2 + u_3)`` rad; the base command and the block position's part are as before."""
+    env = SPMTLynxArmEnv(observe_command=True, level_weight=B)
+    try:
+        s = env.goal_spec
+        goal = np.array([0.15, -0.06, 2.5 * B])
+        level = np.r_[goal, 0.3, 0.2, -0.5, 0.3]  # u1 + u2 + u3 = 0: pointing down
+        assert s.cost(level, goal) == pytest.approx(0.0, abs=1e-15)
+        tilted = np.r_[goal + [0.01, 0, 0], 0.9, 0.2, -0.5, 0.4]  # 1 cm off, u1 + u2 + u3 = 0.1
+        pitch = 0.1 * 600 * np.pi / 2000
+        d2 = 0.01**2 + (B * pitch) ** 2
+        assert s.cost(tilted, goal) == pytest.approx(1 - np.exp(-0.5 * d2 / s.cost_width**2), rel=1e-12)
+        obs, info = env.reset(seed=0, options={"n_blocks": 2})
+        assert info["distance"] == pytest.approx(np.linalg.norm(obs["observation"][:3] - goal))
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="needs observe_command=True"):
+        SPMTLynxArmEnv(level_weight=B)
+    with pytest.raises(ValueError, match="level_weight"):
+        SPMTLynxArmEnv(observe_command=True, level_weight=-1.0)

@@ -49,11 +49,13 @@ def test_arm_presets_are_the_papers_setting():
     np.testing.assert_allclose(p.agent.target_cov, np.eye(3) * BLOCK_SIZE**2 / 4, rtol=0, atol=0)
     narrow = PRESETS["arm-stack-narrow"]
     assert narrow.agent == p.agent and narrow.env_kwargs == {"cost_width": BLOCK_SIZE}
-    cmd, release = PRESETS["arm-stack-command"], PRESETS["arm-stack-release"]
-    assert cmd.env_kwargs == {**release.env_kwargs, "observe_command": True} and cmd.trials == release.trials
+    tower, release = PRESETS["arm-tower"], PRESETS["arm-stack-release"]
+    assert tower.env_kwargs == {**release.env_kwargs, "observe_command": True, "level_weight": BLOCK_SIZE}
+    assert tower.trials == release.trials
     xi = np.zeros((7, 7))
     xi[:3, :3] = release.agent.target_cov
-    assert cmd.agent == replace(release.agent, target_cov=xi.tolist())
+    assert tower.agent == replace(release.agent, target_cov=xi.tolist(), approach_offset=[0.0, 0.0, 0.03],
+                                  approach_steps=2)
     for j in TEST_BLOCKS:  # the per-block baseline
         b = PRESETS[f"arm-block{j}"]
         assert b.agent.training_targets == [list(block_goal(j))] and b.trials == 10
@@ -88,6 +90,8 @@ def test_every_preset_builds_a_valid_agent(name):
                 np.testing.assert_array_equal(agent.spec.target_offset[:3], [0.0, 0.0, v])
             elif k == "observe_command":
                 assert len(agent.spec.command_names) == (4 if v else 0)
+            elif k == "level_weight":
+                assert agent.spec.cost_weight[4, 4] == pytest.approx((v * 0.3 * np.pi) ** 2)
             else:
                 assert getattr(agent.spec, k) == v
     finally:
