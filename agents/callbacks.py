@@ -199,6 +199,8 @@ def log_trial(writer, agent, rec: dict[str, Any], predicted: dict[str, np.ndarra
             writer.add_scalar(tag, float(value), step)
     for k, v in enumerate(rec.get("policy_restart_objectives") or ()):
         writer.add_scalar(f"policy/restart_objective/{k}", float(v), step)
+    for k, v in enumerate(rec.get("policy_beam_objectives") or ()):
+        writer.add_scalar(f"policy/beam_objective/{k}", float(v), step)
     if rec.get("utilities") is not None:
         for i, u in enumerate(rec["utilities"]):
             writer.add_scalar(f"targets/utility/{i}", float(u), step)

@@ -50,6 +50,7 @@ def agent_state(agent) -> dict[str, Any]:
         "rollouts": [{k: torch.as_tensor(v) for k, v in r.items()} for r in agent.rollouts],
         "model": agent.model.state_dict() if agent.model.num_data else None,
         "policy": {k: v.detach().clone() for k, v in agent.policy.state_dict().items()},
+        "beam": [{k: v.detach().clone() for k, v in p.state_dict().items()} for p in agent.beam],
         "torch_rng": agent.generator.get_state(),
         "device": agent.device.type,
         "numpy_rng": _np_rng_state(agent.np_rng),
@@ -183,7 +184,6 @@ def restore_agent(agent, state: dict[str, Any]) -> None:
         ValueError: the checkpoint is for another env, or holds rollouts, model or policy tensors of the
             wrong shape or with NaN/inf, or generator states that do not load.
     """
-    from .policies import RBFPolicy
 
     spec = agent.spec
     if list(spec.state_names) != list(state["spec_state_names"]):
@@ -195,23 +195,13 @@ def restore_agent(agent, state: dict[str, Any]) -> None:
             agent.model.load_state_dict(state["model"])
         except (KeyError, RuntimeError, TypeError) as e:
             raise ValueError(f"the checkpoint's GP model does not load: {e}") from None
-    pol = state["policy"]
-    if not isinstance(pol, dict):
-        raise ValueError("the checkpoint's policy is not a dictionary of tensors")
-    _check_finite("policy", pol)
-    if isinstance(agent.policy, RBFPolicy):  # the number of centres comes from the checkpoint
-        P, F = agent.policy.input_dim, agent.policy.output_dim
-        c, t = pol.get("centres"), pol.get("targets")
-        if c is None or t is None or c.ndim != 2 or c.shape[1] != P or tuple(t.shape) != (c.shape[0], F):
-            raise ValueError(f"the checkpoint's RBF policy needs centres (K, {P}) and targets (K, {F}), got "
-                             f"{None if c is None else tuple(c.shape)} and {None if t is None else tuple(t.shape)}")
-        agent.policy.centres.data = torch.zeros_like(c, device=agent.device)
-        agent.policy.targets.data = torch.zeros_like(t, device=agent.device)
-    expected = {k: tuple(v.shape) for k, v in agent.policy.state_dict().items()}
-    got = {k: tuple(v.shape) for k, v in pol.items() if isinstance(v, torch.Tensor)}
-    if got != expected:
-        raise ValueError(f"the checkpoint's policy tensors {got} do not fit this policy {expected}")
-    agent.policy.load_state_dict(pol)
+    _load_policy(agent.policy, state["policy"], "policy", agent.device)
+    beam = _as_list(state.get("beam", []), "beam")  # format 2 checkpoints before the beam have none
+    if len(beam) > len(agent.beam):
+        raise ValueError(f"the checkpoint holds {len(beam)} beam policies, the configuration at most {len(agent.beam)}")
+    agent.beam = agent.beam[: len(beam)]
+    for i, (member, pol) in enumerate(zip(agent.beam, beam, strict=True)):
+        _load_policy(member, pol, f"beam policy {i}", agent.device)
     saved = state.get("device", "cpu")
     if saved != agent.device.type:
         raise ValueError(f"the checkpoint's random generator is a {saved} one, the agent's a {agent.device.type} one: "
@@ -224,6 +214,28 @@ def restore_agent(agent, state: dict[str, Any]) -> None:
     agent.history = [h for h in _as_list(state["history"], "history") if isinstance(h, dict)]
     if len(agent.history) != len(state["history"]):
         raise ValueError("the checkpoint's history holds entries that are not records")
+
+
+def _load_policy(policy, pol, name: str, device) -> None:
+    """Load a checkpoint's policy tensors ``pol`` into ``policy``, checked (shapes, NaN/inf)."""
+    from .policies import RBFPolicy
+
+    if not isinstance(pol, dict):
+        raise ValueError(f"the checkpoint's {name} is not a dictionary of tensors")
+    _check_finite(name, pol)
+    if isinstance(policy, RBFPolicy):  # the number of centres comes from the checkpoint
+        P, F = policy.input_dim, policy.output_dim
+        c, t = pol.get("centres"), pol.get("targets")
+        if c is None or t is None or c.ndim != 2 or c.shape[1] != P or tuple(t.shape) != (c.shape[0], F):
+            raise ValueError(f"the checkpoint's RBF {name} needs centres (K, {P}) and targets (K, {F}), got "
+                             f"{None if c is None else tuple(c.shape)} and {None if t is None else tuple(t.shape)}")
+        policy.centres.data = torch.zeros_like(c, device=device)
+        policy.targets.data = torch.zeros_like(t, device=device)
+    expected = {k: tuple(v.shape) for k, v in policy.state_dict().items()}
+    got = {k: tuple(v.shape) for k, v in pol.items() if isinstance(v, torch.Tensor)}
+    if got != expected:
+        raise ValueError(f"the checkpoint's {name} tensors {got} do not fit this policy {expected}")
+    policy.load_state_dict(pol)
 
 
 def _as_list(x, name: str) -> list:

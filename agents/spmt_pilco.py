@@ -75,6 +75,13 @@ class AgentConfig:
         restart_trials: run the restarts only in the first ``restart_trials`` policy trials (None: in
             every trial). Later, the perturbations are still drawn, so the run's random stream, and
             with it every later choice, is what it would have been had the restarts run and lost.
+        beam_size: policies carried through the first ``beam_trials`` policy trials (1: one, no beam). Each
+            is searched from its own parameters in every trial (restarts included), under the same model,
+            and the one with the best objective acts for that trial's rollout; after ``beam_trials`` the
+            best is kept and the others dropped. PILCO's search is local, and which swing-up it settles
+            in is decided in the first trials; policies started apart settle apart, and the model,
+            shared, picks the best (:meth:`SPMTPILCO.search_beam`). Each member costs a search per trial.
+        beam_trials: the policy trials (counted from 0) with a beam.
         gp_iters: L-BFGS iterations per GP fit.
         target_selection: ``"utility"`` (Eq. 25), ``"round_robin"`` or ``"random"``.
         target_proposal: ``None`` (the training targets stay as given) or ``"worst_predicted"``: after
@@ -131,6 +138,8 @@ class AgentConfig:
     policy_restarts: int = 0
     restart_noise: float = 0.1
     restart_trials: int | None = None
+    beam_size: int = 1
+    beam_trials: int = 0
     gp_iters: int = 100
     target_selection: str = "utility"
     target_curriculum: int = 0
@@ -194,11 +203,18 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
     if cfg.target_selection not in TARGET_STRATEGIES:
         raise ValueError(f"target_selection must be one of {TARGET_STRATEGIES}, got {cfg.target_selection!r}")
     for name in ("num_basis", "policy_iters", "policy_stall_iters", "gp_iters", "sparse_threshold", "num_inducing",
-                 "random_rollouts", "search_workers", "proposal_candidates", "max_training_targets"):
+                 "random_rollouts", "search_workers", "proposal_candidates", "max_training_targets", "beam_size"):
         _positive_int(name, getattr(cfg, name))
     if isinstance(cfg.target_curriculum, bool) or not isinstance(cfg.target_curriculum, int | np.integer) \
             or cfg.target_curriculum < 0:
         raise ValueError(f"target_curriculum must be a non-negative integer, got {cfg.target_curriculum!r}")
+    if isinstance(cfg.beam_trials, bool) or not isinstance(cfg.beam_trials, int | np.integer) or cfg.beam_trials < 0 \
+            or (cfg.beam_size > 1) != (cfg.beam_trials > 0):
+        raise ValueError("beam_size and beam_trials go together: beam_size > 1 with beam_trials >= 1, or "
+                         f"beam_size 1 with beam_trials 0; got {cfg.beam_size!r} and {cfg.beam_trials!r}")
+    if cfg.beam_size > 1 and cfg.policy == "affine":
+        raise ValueError("beam_size > 1 needs the RBF policy: the affine policy starts at zero, so every member "
+                         "of the beam would start, and stay, the same")
     if cfg.target_proposal not in TARGET_PROPOSALS:
         raise ValueError(f"target_proposal must be one of {TARGET_PROPOSALS}, got {cfg.target_proposal!r}")
     if cfg.target_proposal is not None:
@@ -337,6 +353,8 @@ class SPMTPILCO:
             max_iter=self.config.gp_iters, generator=self.generator, device=self.device,
         )  # fmt: skip
         self.policy = self._new_policy()
+        #: the beam's other policies (see ``beam_size``), empty without a beam and once it has ended
+        self.beam: list[Policy] = [self._new_policy() for _ in range(self.config.beam_size - 1)]
         self.rollouts: list[dict[str, np.ndarray]] = []  # states, actions, next_states, costs, target
         self.history: list[dict[str, Any]] = []
         #: predicted state and cost distributions of the last rollout's target (None after a random one)
@@ -595,6 +613,35 @@ class SPMTPILCO:
             out["restart_objectives"] = objectives
         return out
 
+    def search_beam(self) -> dict[str, Any]:
+        """:meth:`search_policy` for the acting policy and, within ``beam_trials``, for every other member of
+        the beam; the member with the best objective becomes :attr:`policy`. Past ``beam_trials`` the beam
+        is dropped first, leaving the acting policy alone.
+
+        Returns :meth:`search_policy`'s record of the winner, its ``iterations`` and ``evaluations`` summed
+        over the members and, with a beam, ``beam_objectives`` (the acting policy's first, then the
+        others') and ``beam_winner`` (the index into that list).
+        """
+        done = sum(1 for h in self.history if h["kind"] == "policy")
+        if done >= self.config.beam_trials:
+            self.beam = []
+        if not self.beam:
+            return self.search_policy()
+        members = [self.policy, *self.beam]
+        results = []
+        for k, member in enumerate(members):
+            self.policy = member
+            results.append(self.search_policy())
+            log.info("beam member %d/%d: objective %.4f", k + 1, len(members), results[-1]["objective"])
+        objectives = [r["objective"] for r in results]
+        best = int(np.argmin(objectives))
+        self.policy, self.beam = members[best], members[:best] + members[best + 1 :]
+        out = dict(results[best])
+        out["iterations"] = sum(r["iterations"] for r in results)
+        out["evaluations"] = sum(r["evaluations"] for r in results)
+        out.update(beam_objectives=objectives, beam_winner=best)
+        return out
+
     def target_utilities(self, state_covs: np.ndarray | None = None) -> np.ndarray:
         """Eq. 25: ``U(tau_i) = sum_t |Sigma_t | tau_i|`` over the predicted trajectory, `(n,)`.
 
@@ -713,7 +760,7 @@ class SPMTPILCO:
             if not self._emit("model_fit", rec):
                 return
             t0 = time.perf_counter()
-            search = self.search_policy()
+            search = self.search_beam()
             rec.update(policy_search_s=time.perf_counter() - t0, **{f"policy_{k}": v for k, v in search.items()})
             if not self._emit("policy_search", rec):
                 return
