@@ -43,7 +43,8 @@ from .cartpole import agent_policy
 from .presets import TEST_BLOCKS, TOWER_XY, TRAIN_BLOCKS, block_goal
 from .results import run_summary, se95, write_results
 
-__all__ = ["affine_extrapolation", "block_of", "distance_figure", "evaluate_arm", "tower_test"]
+__all__ = ["affine_extrapolation", "arm_report", "block_of", "distance_figure", "evaluate_arm", "pooled_arm_figure",
+           "tower_test"]
 
 log = logging.getLogger(__name__)
 
@@ -105,6 +106,62 @@ def distance_figure(t: np.ndarray, per_block: dict[str, dict], key: str, title: 
         ax.fill_between(t, m - se, m + se, alpha=0.2)
     ax.set(xlabel="time [s]", ylabel="distance to target [m]", title=title, ylim=(0, None))
     ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def _pool(rows: Sequence[dict]) -> dict[str, list[dict]]:
+    """Arm runs' ``results.json`` grouped by experiment (preset and settings, seeds apart), in first-seen order."""
+    from .report import _group_key
+
+    groups: dict[str, list[dict]] = {}
+    for r in rows:
+        groups.setdefault(_group_key(r), []).append(r)
+    return groups
+
+
+def arm_report(rows: Sequence[dict]) -> str:
+    """A Markdown table of arm runs pooled over seeds: per block the seed-averaged mean final distance (cm)
+    and the stacks pooled over seeds, then the complete towers pooled (``spmt-rl report`` on arm runs)."""
+    blocks = sorted({b for r in rows for b in r["blocks"]}, key=lambda b: int(b.removeprefix("block")))
+    head = ["experiment", "seeds", *blocks, "towers complete"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, rs in _pool(rows).items():
+        cells = []
+        for b in blocks:
+            have = [r["blocks"][b] for r in rs if b in r["blocks"]]
+            if not have:
+                cells.append("–")
+                continue
+            d = np.mean([h["final_distance"] for h in have]) * 100
+            cells.append(f"{d:.2f} cm, {sum(h['stacked'] for h in have)}/{sum(h['rollouts'] for h in have)}")
+        towers = [r["towers"] for r in rs if "towers" in r]
+        tw = f"{sum(t['complete'] for t in towers)}/{sum(t['towers'] for t in towers)}" if towers else "-"
+        seeds = ", ".join(str(r["seed"]) for r in rs)
+        lines.append(f"| {name} | {seeds} | " + " | ".join(cells) + f" | {tw} |")
+    return "\n".join(lines)
+
+
+def pooled_arm_figure(rows: Sequence[dict], key: str = "distance"):
+    """Figure 6 of the paper over seeds: per block the seed-averaged mean distance to the goal against time,
+    with the band from the best to the worst seed; one panel per experiment."""
+    from matplotlib.figure import Figure
+
+    groups = _pool(rows)
+    fig = Figure(figsize=(6.5, 3.6 * len(groups)), dpi=100)
+    axes = fig.subplots(len(groups), 1, squeeze=False)[:, 0]
+    for ax, (name, rs) in zip(axes, groups.items(), strict=True):
+        t = np.asarray(rs[0]["time"])
+        for b in sorted(rs[0]["blocks"], key=lambda b: int(b.removeprefix("block"))):
+            curves = np.array([r["blocks"][b][f"{key}_mean"] for r in rs if b in r["blocks"]]) * 100
+            trained = rs[0]["blocks"][b]["trained"]
+            ax.plot(t, curves.mean(0), "-" if trained else "--", marker="o", ms=3,
+                    label=f"{b}{'' if trained else ' (unseen)'}")
+            ax.fill_between(t, curves.min(0), curves.max(0), alpha=0.15)
+        ax.set(xlabel="time [s]", ylabel="distance to the goal [cm]", ylim=(0, None),
+               title=f"{name}: mean over seeds {', '.join(str(r['seed']) for r in rs)} (band: best to worst seed)")
+        ax.title.set_fontsize(9)
+        ax.legend(fontsize=8)
     fig.tight_layout()
     return fig
 

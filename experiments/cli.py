@@ -46,11 +46,24 @@ def _results_files(dirs: list[Path]) -> list[Path]:
 def report(run_dirs: list[Path], figure: Path | None = None) -> str:
     """The table of runs' ``results.json`` beside the paper's numbers, and the runs pooled by configuration
     over their seeds; with ``figure``, also the seed-averaged cost curves of every experiment in one plot
-    saved there (PNG). A directory that is not a run (a sweep's) stands for every evaluated run below it."""
+    saved there (PNG). A directory that is not a run (a sweep's) stands for every evaluated run below it.
+    Arm runs get their own table (:func:`~spmt_rl.experiments.arm.arm_report`) and figure, the paper's Figure 6
+    over seeds (:func:`~spmt_rl.experiments.arm.pooled_arm_figure`)."""
     from .figures import comparison_figure
     from .report import aggregate_seeds, report_table
 
     rows = [json.loads(f.read_text()) for f in _results_files(run_dirs)]
+    arm = [r for r in rows if "blocks" in r]
+    if arm:
+        if len(arm) != len(rows):
+            raise ValueError("report cart-pole and arm runs separately: these directories hold both")
+        from .arm import arm_report, pooled_arm_figure
+
+        if figure is not None:
+            figure.parent.mkdir(parents=True, exist_ok=True)
+            pooled_arm_figure(arm).savefig(figure)
+            log.info("figure: %s", figure)
+        return arm_report(arm)
     if figure is not None:
         figure.parent.mkdir(parents=True, exist_ok=True)
         comparison_figure(aggregate_seeds(rows)).savefig(figure)
@@ -105,10 +118,12 @@ def _parser() -> argparse.ArgumentParser:
                    help=f"rollouts per training target, arm: per block (default {EVAL_ROLLOUTS})")
     e.add_argument("--generalisation", action="store_true",
                    help="cart-pole: also the paper's protocol (100 rollouts at -1.5, -1.4, ..., 1.5 m), figures")
-    r = sub.add_parser("report", help="cart-pole runs' results beside the paper's numbers, pooled over seeds")
+    r = sub.add_parser("report", help="cart-pole runs' results beside the paper's numbers, pooled over seeds "
+                                      "(arm runs: per block and the tower test, pooled over seeds)")
     r.add_argument("run_dirs", type=Path, nargs="+", help="run directories, or sweep directories (every run below)")
     r.add_argument("--figure", type=Path, default=None,
-                   help="also save the experiments' seed-averaged cost curves in one plot (PNG)")
+                   help="also save the experiments' seed-averaged cost curves in one plot (PNG; arm runs: the "
+                        "seed-averaged distance curves per block, Figure 6)")
     return parser
 
 

@@ -88,3 +88,28 @@ def test_affine_policy_class_cannot_reach_block_6_from_blocks_2_4_5():
             _, _, _, _, info = env.step(u)
         assert abs(info["true_distance"] - expected) < 1e-3
     env.close()
+
+
+def test_arm_report_pools_seeds_per_block_and_towers(tmp_path):
+    """``spmt-rl report`` on arm runs: the table pools seeds per experiment and block, and the figure (Figure 6
+    over seeds) is written; cart-pole and arm runs together are refused."""
+    from spmt_rl.experiments.cli import report
+
+    def run(seed, d2, d6, stacked, complete):
+        blocks = {f"block{j}": {"final_distance": d, "stacked": stacked, "rollouts": 10, "trained": j == 2,
+                                "distance_mean": [0.2, d, d]}
+                  for j, d in ((2, d2), (6, d6))}  # fmt: skip
+        r = {"preset": "arm-tower", "seed": seed, "config": {}, "time": [0.0, 0.5, 1.0], "blocks": blocks,
+             "towers": {"complete": complete, "towers": 10}}
+        (tmp_path / f"s{seed}").mkdir()
+        (tmp_path / f"s{seed}" / "results.json").write_text(json.dumps(r))
+
+    run(0, 0.010, 0.020, 8, 3)
+    run(1, 0.006, 0.010, 6, 1)
+    table = report([tmp_path], tmp_path / "fig.png")
+    assert "| arm-tower | 0, 1 | 0.80 cm, 14/20 | 1.50 cm, 14/20 | 4/20 |" in table
+    assert (tmp_path / "fig.png").stat().st_size > 0
+    (tmp_path / "cp").mkdir()
+    (tmp_path / "cp" / "results.json").write_text(json.dumps({"preset": "cartpole-exp1", "seed": 0}))
+    with pytest.raises(ValueError, match="separately"):
+        report([tmp_path])
