@@ -1,0 +1,2 @@
+- experiment=arm-tower
+- seed=0
