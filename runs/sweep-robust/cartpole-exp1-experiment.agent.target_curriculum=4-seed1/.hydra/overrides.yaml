@@ -1,0 +1,3 @@
+- experiment=cartpole-exp1
+- seed=1
+- experiment.agent.target_curriculum=4

@@ -1,0 +1,3 @@
+- experiment=cartpole-exp1
+- seed=2
+- experiment.agent.target_curriculum=4
