@@ -6,7 +6,7 @@ hydra:
     subdir: ${hydra:runtime.choices.experiment}${spmt_rl_tag:${hydra.job.override_dirname}}-seed${seed}
   launcher:
     _target_: hydra_plugins.hydra_joblib_launcher.joblib_launcher.JoblibLauncher
-    n_jobs: -1
+    n_jobs: 2
     backend: null
     prefer: processes
     require: null
@@ -122,10 +122,11 @@ hydra:
   overrides:
     hydra:
     - hydra.sweep.dir=runs/sweep-arm
+    - hydra.launcher.n_jobs=2
     - hydra.mode=MULTIRUN
     task:
-    - experiment=arm-stack-release
-    - seed=range(3)
+    - experiment=arm-tower
+    - seed=range(5)
   job:
     name: sweep
     chdir: false
@@ -162,7 +163,7 @@ hydra:
       provider: schema
     output_dir: ???
     choices:
-      experiment: arm-stack-release
+      experiment: arm-tower
       hydra/env: default
       hydra/callbacks: null
       hydra/job_logging: default
@@ -190,12 +191,52 @@ experiment:
     - - 0.00046224999999999993
       - 0.0
       - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
     - - 0.0
       - 0.00046224999999999993
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
       - 0.0
     - - 0.0
       - 0.0
       - 0.00046224999999999993
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+    - - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+    - - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+    - - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+    - - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
     policy: affine
     squash: sin
     num_basis: 100
@@ -211,6 +252,11 @@ experiment:
     target_selection: utility
     target_curriculum: 0
     target_proposal: null
+    approach_offset:
+    - 0.0
+    - 0.0
+    - 0.03
+    approach_steps: 2
     proposal_candidates: 13
     max_training_targets: 8
     sparse_threshold: 300
@@ -224,7 +270,10 @@ experiment:
   independent: false
   env_kwargs:
     release_height: 0.008
-  description: arm-stack aiming 8 mm above each resting goal, from five random rollouts
+    observe_command: true
+    level_weight: 0.043
+  description: 'tower building: arm-stack-release with the last servo command in the
+    state, a level gripper and an approach from 3 cm above'
   covered: 1.2
 seed: 0
 rollouts: null
