@@ -152,7 +152,7 @@ class Propagator:
         self._trig_rep = self._trig_idx.repeat_interleave(2)  # the input angle of each trig output
         trig_x = [2 * D + j for j in range(2 * A)]
         trig_d = [2 * D + 2 * A + j for j in range(2 * A)]
-        self._policy_idx = ix(plain + trig_x + [D + i for i in plain if i not in commands] + trig_d)
+        self._policy_idx = ix(plain + trig_x + [D + i for i in policy.features.plain_diff_dims] + trig_d)
         z2 = 2 * D + 4 * A
         self._v_idx = ix(list(range(z2, z2 + F)))  # pre-squash controls
         self._gp_idx = ix(plain + trig_x + list(range(z2 + F, z2 + 2 * F)))

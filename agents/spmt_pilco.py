@@ -32,7 +32,7 @@ from spmt_rl.data import transition_dataset
 from spmt_rl.gp import GPModel
 from spmt_rl.optim import minimize_lbfgs
 from spmt_rl.rollout import rollout
-from spmt_rl.spec import GoalEnvSpec
+from spmt_rl.spec import GoalEnvSpec, contains_bool
 
 from .callbacks import CheckpointCallback, ProgressCallback, TensorBoardCallback
 from .checkpoint import previous_checkpoint, read_checkpoint, restore_agent, save_checkpoint
@@ -240,7 +240,7 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
         except (TypeError, ValueError):
             raise ValueError(f"approach_offset must be {spec.target_dim} real numbers, got {cfg.approach_offset!r}") \
                 from None
-        if offset.shape != (spec.target_dim,) or not np.all(np.isfinite(offset)) or has_bool(cfg.approach_offset):
+        if offset.shape != (spec.target_dim,) or not np.all(np.isfinite(offset)) or contains_bool(cfg.approach_offset):
             raise ValueError(f"approach_offset must be {spec.target_dim} finite real numbers {spec.target_names}, "
                              f"got {cfg.approach_offset!r}")
         offset = offset.tolist()
@@ -262,11 +262,6 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
                          f"{cfg.policy_restarts} and {cfg.restart_noise}")  # fmt: skip
     return replace(cfg, training_targets=targets.tolist(), target_cov=xi.tolist(), horizon=horizon, seed=int(cfg.seed),
                    approach_offset=offset, approach_steps=int(cfg.approach_steps))
-
-
-def has_bool(v) -> bool:
-    """Whether ``v`` is a bool or a (nested) list/tuple holding one (numpy would silently take it as 1.0)."""
-    return isinstance(v, bool | np.bool_) or (isinstance(v, list | tuple) and any(has_bool(e) for e in v))
 
 
 def proposal_grid(spec: GoalEnvSpec, per_coordinate: int) -> np.ndarray:
@@ -374,6 +369,11 @@ class SPMTPILCO:
     def training_targets(self) -> np.ndarray:
         """`(n, T)` training targets."""
         return np.asarray(self.config.training_targets, dtype=np.float64)
+
+    @property
+    def policy_trials_done(self) -> int:
+        """Policy trials in :attr:`history` (the count the restarts, the curriculum and the beam go by)."""
+        return sum(1 for h in self.history if h["kind"] == "policy")
 
     @property
     def target_offsets(self) -> np.ndarray | None:
@@ -514,7 +514,7 @@ class SPMTPILCO:
         during the ``target_curriculum`` (see :class:`AgentConfig`), which counts the policy trials in
         :attr:`history`."""
         n, c = len(self.training_targets), self.config.target_curriculum
-        j = sum(1 for h in self.history if h["kind"] == "policy")
+        j = self.policy_trials_done
         if c == 0 or j >= c or n == 1:
             return np.arange(n)
         ring = target_rings(self.spec, self.training_targets)
@@ -589,7 +589,7 @@ class SPMTPILCO:
         cfg = self.config
         if cfg.policy_restarts <= 0:
             return out
-        done = sum(1 for h in self.history if h["kind"] == "policy")
+        done = self.policy_trials_done
         run = cfg.restart_trials is None or done < cfg.restart_trials
         params = [p for p in self.policy.parameters() if p.requires_grad]
         best = [p.detach().clone() for p in params]
@@ -622,7 +622,7 @@ class SPMTPILCO:
         over the members and, with a beam, ``beam_objectives`` (the acting policy's first, then the
         others') and ``beam_winner`` (the index into that list).
         """
-        done = sum(1 for h in self.history if h["kind"] == "policy")
+        done = self.policy_trials_done
         if done >= self.config.beam_trials:
             self.beam = []
         if not self.beam:

@@ -32,7 +32,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["GoalEnvSpec"]
+__all__ = ["GoalEnvSpec", "contains_bool"]
+
+
+def contains_bool(v) -> bool:
+    """Whether ``v`` is a bool or a (nested) list/tuple holding one (numpy would silently take it as 1.0)."""
+    return isinstance(v, bool | np.bool_) or (isinstance(v, list | tuple) and any(contains_bool(e) for e in v))
 
 
 def _frozen(a, shape: tuple[int, ...], name: str) -> np.ndarray:
@@ -229,9 +234,6 @@ class GoalEnvSpec:
         ``ValueError``.
         """
 
-        def has_bool(v) -> bool:  # numpy would silently turn True into 1.0 inside a list
-            return isinstance(v, bool | np.bool_) or (isinstance(v, list | tuple) and any(has_bool(e) for e in v))
-
         expected = f"{self.target_dim} real number(s) {self.target_names}"
         try:
             raw = np.asarray(target)
@@ -239,8 +241,8 @@ class GoalEnvSpec:
             raise TypeError(f"target must be {expected}, got {target!r}") from None
         except ValueError:  # e.g. a ragged nested list
             raise ValueError(f"target must be {expected}, got {target!r}") from None
-        if raw.dtype.kind not in "iuf" or has_bool(target):
-            boolean = raw.dtype.kind == "b" or has_bool(target)
+        if raw.dtype.kind not in "iuf" or contains_bool(target):
+            boolean = raw.dtype.kind == "b" or contains_bool(target)
             what = "booleans are not numbers here" if boolean else f"dtype {raw.dtype}"
             raise TypeError(f"target must be {expected}, got {target!r} ({what})")
         arr = np.atleast_1d(np.asarray(target, dtype=np.float64))
