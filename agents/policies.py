@@ -76,9 +76,19 @@ class PolicyFeatures:
 
 
 class Policy(nn.Module):
-    """Base class: a map from the policy input `(..., P)` to pre-squash controls `(..., F)`."""
+    """Base class: a map from the policy input `(..., P)` to pre-squash controls `(..., F)`.
 
-    def __init__(self, features: PolicyFeatures, *, squash: str = "sin", device=None):
+    With ``increment=s`` the policy moves the last command instead of setting the control:
+    ``u = c + s u_max squash(v)``, where ``c`` is the state's command dims (:attr:`GoalEnvSpec.command_names
+    <spmt_rl.spec.GoalEnvSpec.command_names>`, in the order of the actions). At ``squash(v) = 0`` it holds
+    still, so its fixed point is where ``v = 0``, which an affine ``v`` puts at ``x = tau`` for every target
+    with ``A`` acting on ``tau - x`` alone: it can extrapolate past the training targets. The sum is linear,
+    so the moment matching stays exact; the env clips ``u`` to ``[-u_max, u_max]`` and :meth:`act` does the
+    same, which the prediction does not know (it matters only where the command leaves the action range).
+    """
+
+    def __init__(self, features: PolicyFeatures, *, squash: str = "sin", increment: float | None = None,
+                 device=None):
         super().__init__()
         if squash not in SQUASHES:
             raise ValueError(f"unknown squash {squash!r}; choose one of {SQUASHES}")
@@ -87,6 +97,21 @@ class Policy(nn.Module):
         spec = features.spec
         self.register_buffer("u_max", torch.tensor(spec.action_bound, dtype=_DT, device=device))
         self.input_dim, self.output_dim = features.dim, spec.action_dim
+        self.increment = None
+        if increment is not None:
+            if isinstance(increment, bool) or not isinstance(increment, (int, float)) or not (
+                    0 < float(increment) < float("inf")):
+                raise ValueError(f"increment must be a positive finite number or None, got {increment!r}")
+            if len(spec.command_dims) != spec.action_dim:
+                raise ValueError("an incremental policy needs the last command in the state (the spec's "
+                                 "command_names, one per action)")
+            self.increment = float(increment)
+        self.command_dims = tuple(spec.command_dims)
+
+    @property
+    def output_scale(self) -> Tensor:
+        """`(F,)` the bound of the squashed output: ``u_max``, or ``increment * u_max`` for an incremental policy."""
+        return self.u_max if self.increment is None else self.increment * self.u_max
 
     def pre_squash(self, p: Tensor) -> Tensor:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -102,19 +127,23 @@ class Policy(nn.Module):
 
     def act(self, state: Tensor, target_state: Tensor) -> Tensor:
         """Deterministic controls `(..., F)` in ``[-u_max, u_max]`` for states and targets `(..., D)`."""
-        return self.u_max * _SQUASH[self.squash][0](self.pre_squash(self.features(state, target_state)))
+        out = self.output_scale * _SQUASH[self.squash][0](self.pre_squash(self.features(state, target_state)))
+        if self.increment is None:
+            return out
+        return torch.clamp(state[..., list(self.command_dims)] + out, -self.u_max, self.u_max)
 
     def squash_core(self, mi: Tensor, sii: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """The squash's ``(M, V, diagonal of E[du/dv])`` for ``v ~ N(mi (..., F), sii (..., F, F))`` (no checks)."""
-        return _SQUASH[self.squash][1](mi, sii, self.u_max)
+        """The squash's ``(M, V, diagonal of E[dy/dv])`` for ``v ~ N(mi (..., F), sii (..., F, F))`` (no checks):
+        of the control, or for an incremental policy of its step ``y = increment u_max squash(v)``."""
+        return _SQUASH[self.squash][1](mi, sii, self.output_scale)
 
 
 class AffinePolicy(Policy):
     """``v = A p + b`` (paper section 5.2); ``A: (F, P)``, ``b: (F,)``, both initialised to ``init_scale * N(0, 1)``."""
 
     def __init__(self, features: PolicyFeatures, *, init_scale: float = 0.0, generator=None, squash: str = "sin",
-                 device=None):
-        super().__init__(features, squash=squash, device=device)
+                 increment: float | None = None, device=None):
+        super().__init__(features, squash=squash, increment=increment, device=device)
         F, P = self.output_dim, self.input_dim
         self.A = nn.Parameter(init_scale * torch.randn(F, P, generator=generator, dtype=_DT, device=device))
         self.b = nn.Parameter(init_scale * torch.randn(F, generator=generator, dtype=_DT, device=device))
@@ -145,10 +174,11 @@ class RBFPolicy(Policy):
         target_scale: float = 0.1,
         generator=None,
         squash: str = "sin",
+        increment: float | None = None,
     ):
         centres = torch.as_tensor(centres, dtype=_DT)
         device = centres.device
-        super().__init__(features, squash=squash, device=device)
+        super().__init__(features, squash=squash, increment=increment, device=device)
         if centres.ndim != 2 or centres.shape[1] != self.input_dim:
             raise ValueError(f"centres must be (K, {self.input_dim}), got {tuple(centres.shape)}")
         K = centres.shape[0]
@@ -197,12 +227,13 @@ class RBFPolicy(Policy):
 
 def make_policy(
     kind: str, features: PolicyFeatures, *, num_basis: int = 100, centre_samples: Tensor | None = None,
-    generator: torch.Generator | None = None, squash: str = "sin", device=None,
+    generator: torch.Generator | None = None, squash: str = "sin", increment: float | None = None, device=None,
 ) -> Policy:  # fmt: skip
     """A policy by name: ``"rbf"`` (``num_basis`` centres from ``centre_samples (>= K, P)``, on their device) or
-    ``"affine"`` (on ``device``), with the squash ``"sin"`` or ``"sat"``."""
+    ``"affine"`` (on ``device``), with the squash ``"sin"`` or ``"sat"``, setting the control or, with
+    ``increment``, moving the last command (:class:`Policy`)."""
     if kind == "affine":
-        return AffinePolicy(features, generator=generator, squash=squash, device=device)
+        return AffinePolicy(features, generator=generator, squash=squash, increment=increment, device=device)
     if kind == "rbf":
         if centre_samples is None or centre_samples.shape[0] < num_basis:
             raise ValueError(f"the RBF policy needs at least num_basis = {num_basis} centre samples")
@@ -211,5 +242,6 @@ def make_policy(
         names = features.names
         ell = torch.tensor([0.7 if n.startswith(("sin(", "cos(", "d_sin(", "d_cos(")) else 1.0 for n in names],
                            dtype=_DT, device=dev)  # fmt: skip
-        return RBFPolicy(features, centre_samples[idx], lengthscale=ell, generator=generator, squash=squash)
+        return RBFPolicy(features, centre_samples[idx], lengthscale=ell, generator=generator, squash=squash,
+                         increment=increment)
     raise ValueError(f"unknown policy {kind!r}; choose 'rbf' or 'affine'")

@@ -6,7 +6,8 @@ to the growing Gaussian ``z`` (so every cross-covariance is kept):
 1. ``z = [x; tau - x]`` (Eq. 11, :func:`state_target_joint`);
 2. ``[sin, cos]`` of the angles of both halves (:func:`trig_moments`);
 3. the policy on its input features (:class:`PolicyFeatures`) -> pre-squash controls ``v``;
-4. ``u = u_max squash(v)`` (:meth:`Policy.squash_core`: ``sin`` or PILCO's ``gSat``);
+4. ``u = u_max squash(v)`` (:meth:`Policy.squash_core`: ``sin`` or PILCO's ``gSat``); for an incremental
+   policy ``y = increment u_max squash(v)``, then the linear ``u = x_c + y`` on the command dims ``x_c``;
 5. the GP on ``[x (angles as sin/cos), u]`` -> state difference ``delta`` (full GP moment matching);
 6. ``m' = m + E[delta]``, ``S' = S + V_delta + cov[x, delta] + cov[x, delta]^T``.
 
@@ -146,7 +147,8 @@ class Propagator:
         def ix(idx):
             return torch.tensor(idx, dtype=torch.long, device=dev)
 
-        # z = [x (D), tau - x (D), trig of x's angles (2A), trig of (tau - x)'s angles (2A), v (F), u (F)]
+        # z = [x (D), tau - x (D), trig of x's angles (2A), trig of (tau - x)'s angles (2A), v (F), u (F)], or for
+        # an incremental policy [..., v (F), y (F), u (F)] with u = x_c + y
         self._trig_idx = ix(ang + [D + a for a in ang])
         self._trig_sq = (self._trig_idx[:, None], self._trig_idx[None, :])
         self._trig_rep = self._trig_idx.repeat_interleave(2)  # the input angle of each trig output
@@ -155,7 +157,13 @@ class Propagator:
         self._policy_idx = ix(plain + trig_x + [D + i for i in policy.features.plain_diff_dims] + trig_d)
         z2 = 2 * D + 4 * A
         self._v_idx = ix(list(range(z2, z2 + F)))  # pre-squash controls
-        self._gp_idx = ix(plain + trig_x + list(range(z2 + F, z2 + 2 * F)))
+        self._increment = policy.increment is not None
+        if self._increment:
+            self._c_idx = ix(list(policy.command_dims))
+            self._y_idx = ix(list(range(z2 + F, z2 + 2 * F)))
+            self._cy_sq = (torch.cat([self._c_idx, self._y_idx])[:, None], torch.cat([self._c_idx, self._y_idx])[None])
+        u0 = z2 + (2 if self._increment else 1) * F  # the controls' first row in z
+        self._gp_idx = ix(plain + trig_x + list(range(u0, u0 + F)))
         # with command dims: x' = L [x; u; delta], L (D, D + F + E) adding delta to the modelled dims and
         # copying u into the command dims; [x; u] are z's rows _xu_idx
         self._commands = bool(commands)
@@ -166,7 +174,7 @@ class Propagator:
             L[modelled, [D + F + j for j in range(E)]] = 1.0
             L[commands, [D + j for j in range(F)]] = 1.0
             self._next_map = L
-            self._xu_idx = ix(list(range(D)) + list(range(z2 + F, z2 + 2 * F)))
+            self._xu_idx = ix(list(range(D)) + list(range(u0, u0 + F)))
             self._xu_sq = (self._xu_idx[:, None], self._xu_idx[None, :])
         self._aug_idx = ix(list(range(D)) + trig_x)  # the augmented state [x, sin/cos of x's angles]
         self._ang = ix(ang)
@@ -229,8 +237,15 @@ class Propagator:
         Zp = Z[..., pi]  # (B, z, P)
         Mv, Vv, Jv = pol(z[..., pi], Zp[..., pi, :])
         z, Z = self._append(z, Z, Mv, Vv, Zp @ Jv)
-        Mu, Vu, ju = self.policy.squash_core(z[..., vi], self._sub(Z, *self._v_sq))  # u = u_max squash(v)
+        Mu, Vu, ju = self.policy.squash_core(z[..., vi], self._sub(Z, *self._v_sq))  # u (or y) = scale squash(v)
         z, Z = self._append(z, Z, Mu, Vu, Z[..., vi] * ju[..., None, :])
+        if self._increment:  # u = x_c + y
+            ci, yi = self._c_idx, self._y_idx
+            F = yi.numel()
+            Vcy = self._sub(Z, *self._cy_sq)
+            Cxy = Vcy[..., :F, F:]  # (exactly symmetric sum, as _append needs)
+            Vu = Vcy[..., :F, :F] + Vcy[..., F:, F:] + (Cxy + Cxy.mT)
+            z, Z = self._append(z, Z, z[..., ci] + z[..., yi], Vu, Z[..., ci] + Z[..., yi])
         Zg = Z[..., gi]
         Md, Vd, Jd = gp_moments_prepared(z[..., gi], Zg[..., gi, :], self.gp, solved_cross=True)
         if self._commands:

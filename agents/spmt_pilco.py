@@ -60,6 +60,10 @@ class AgentConfig:
         target_cov: `(D, D)` target covariance ``Xi`` in state space (zeros: deterministic targets).
         policy: ``"rbf"`` or ``"affine"``.
         squash: the bounded output map, ``"sin"`` (the default) or ``"sat"`` (PILCO's ``gSat``).
+        policy_increment: None (the policy sets the control) or ``s > 0``: the policy moves the last command,
+            ``u = c + s u_max squash(v)``, which needs the command in the state (the spec's ``command_names``).
+            It holds still where ``v = 0``, so it can reach targets past the training ones exactly
+            (see :class:`~spmt_rl.agents.policies.Policy`).
         num_basis: RBF basis functions.
         horizon: prediction and rollout length in steps; None: the env's time limit.
         seed: seeds every random choice of the agent (not global RNGs).
@@ -129,6 +133,7 @@ class AgentConfig:
     target_cov: list[list[float]] | None = None
     policy: str = "rbf"
     squash: str = "sin"
+    policy_increment: float | None = None
     num_basis: int = 100
     horizon: int | None = None
     seed: int = 0
@@ -200,6 +205,14 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
         raise ValueError(f"unknown policy {cfg.policy!r}; choose one of {POLICIES}")
     if cfg.squash not in SQUASHES:
         raise ValueError(f"unknown squash {cfg.squash!r}; choose one of {SQUASHES}")
+    if cfg.policy_increment is not None:
+        inc = cfg.policy_increment
+        if isinstance(inc, bool) or not isinstance(inc, int | float | np.integer | np.floating) \
+                or not 0 < float(inc) < float("inf"):
+            raise ValueError(f"policy_increment must be a positive finite number or None, got {inc!r}")
+        if len(spec.command_dims) != spec.action_dim:
+            raise ValueError("policy_increment needs the last command in the env's state (its spec's "
+                             "command_names, one per action); this env's state has none")
     if cfg.target_selection not in TARGET_STRATEGIES:
         raise ValueError(f"target_selection must be one of {TARGET_STRATEGIES}, got {cfg.target_selection!r}")
     for name in ("num_basis", "policy_iters", "policy_stall_iters", "gp_iters", "sparse_threshold", "num_inducing",
@@ -261,7 +274,8 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
         raise ValueError("policy_restarts and restart_noise must be >= 0, got "
                          f"{cfg.policy_restarts} and {cfg.restart_noise}")  # fmt: skip
     return replace(cfg, training_targets=targets.tolist(), target_cov=xi.tolist(), horizon=horizon, seed=int(cfg.seed),
-                   approach_offset=offset, approach_steps=int(cfg.approach_steps))
+                   approach_offset=offset, approach_steps=int(cfg.approach_steps),
+                   policy_increment=None if cfg.policy_increment is None else float(cfg.policy_increment))
 
 
 def proposal_grid(spec: GoalEnvSpec, per_coordinate: int) -> np.ndarray:
@@ -399,7 +413,8 @@ class SPMTPILCO:
         idx = torch.randint(len(self.training_targets), (n,), generator=self.generator, device=self.device)
         samples = self.features(x0, self.target_states[idx])
         return make_policy(cfg.policy, self.features, num_basis=cfg.num_basis, centre_samples=samples,
-                           generator=self.generator, squash=cfg.squash, device=self.device)  # fmt: skip
+                           generator=self.generator, squash=cfg.squash, increment=cfg.policy_increment,
+                           device=self.device)  # fmt: skip
 
     # ----------------------------------------------------------------- acting
     def act(self, state, target) -> np.ndarray:

@@ -57,16 +57,17 @@ def toy_gp():
     return gp
 
 
-def affine(seed=1, scale=0.3):
-    return AffinePolicy(PolicyFeatures(SPEC), init_scale=scale, generator=torch.Generator().manual_seed(seed))
+def affine(seed=1, scale=0.3, increment=None):
+    return AffinePolicy(PolicyFeatures(SPEC), init_scale=scale, generator=torch.Generator().manual_seed(seed),
+                        increment=increment)
 
 
-def rbf(seed=2, lengthscale_scale=1.0):
+def rbf(seed=2, lengthscale_scale=1.0, increment=None):
     g = torch.Generator().manual_seed(seed)
     feat = PolicyFeatures(SPEC)
     x0 = torch.tensor(SPEC.start_mean) + 0.2 * torch.randn(100, 4, generator=g, dtype=DT)
     samples = feat(x0, torch.tensor(SPEC.target_state(np.array([[0.3, -0.2], [-0.4, 0.1]])))[torch.arange(100) % 2])
-    pol = make_policy("rbf", feat, num_basis=8, centre_samples=samples, generator=g)
+    pol = make_policy("rbf", feat, num_basis=8, centre_samples=samples, generator=g, increment=increment)
     with torch.no_grad():
         pol.raw_lengthscale.copy_(pol.lengthscale_constraint.inverse_transform(pol.lengthscale * lengthscale_scale))
     return pol
@@ -125,7 +126,8 @@ def test_propagator_checks_the_gp_outputs(toy_gp):
 # ----------------------------------------------------------------------------- the propagation
 def monte_carlo(policy, gp, xi, horizon, n=40000, seed=3):
     """Particles: ``u = policy(x, tau)`` with a fresh target draw per step, ``delta ~ N(GP mean, GP var)``
-    on the modelled dims, and the command dims set to ``u``."""
+    on the modelled dims, and the command dims set to ``u`` (for an incremental policy no particle may reach
+    the action bound, where :meth:`Policy.act` clips and the prediction does not)."""
     g = torch.Generator().manual_seed(seed)
     chol = torch.linalg.cholesky(torch.tensor(SPEC.start_cov))
     out_m, out_s = [], []
@@ -136,6 +138,7 @@ def monte_carlo(policy, gp, xi, horizon, n=40000, seed=3):
             tau = xi[b] + torch.randn(n, 4, generator=g, dtype=DT) @ XI.sqrt()
             with torch.no_grad():
                 u = policy.act(x, tau)
+            assert bool((u.abs() < 1).all())
             mu, var = gp.predict(gp_inputs(x.numpy(), u.numpy(), SPEC))
             x = torch.cat([x[:, :2] + mu + var.sqrt() * torch.randn(n, 2, generator=g, dtype=DT), u], -1)
             m.append(x.mean(0))
@@ -145,15 +148,18 @@ def monte_carlo(policy, gp, xi, horizon, n=40000, seed=3):
     return torch.stack(out_m), torch.stack(out_s)
 
 
-@pytest.mark.parametrize("make", [affine, lambda: rbf(seed=5)])
+@pytest.mark.parametrize("make", [affine, lambda: rbf(seed=5), lambda: affine(increment=0.15),
+                                  lambda: rbf(seed=5, increment=0.15)],
+                         ids=["affine", "rbf", "affine-increment", "rbf-increment"])
 def test_propagation_matches_monte_carlo(toy_gp, make):
     """Documented tolerance: |mean difference| < 0.05 MC sd and sds within 6 % over 6 steps, every state dim
     (the command dims included); the MC error of a mean is 0.005 sd and of an sd 0.4 %. Measured: 0.011 sd and
-    0.995-1.017 for this RBF policy. Moment matching is exact per transform; what it approximates is the
-    state distribution by a Gaussian, and a policy that bends sharply over the state spread moves that
-    error: another draw of the RBF centres (seed 2) gives 0.054 sd and an sd ratio of 0.82 after 6 steps,
-    the same for the plain composition of the public transforms, which the fast step matches to rounding
-    (the last test here)."""
+    0.995-1.017 for this RBF policy, and for the incremental policies (``u = c + 0.15 sin(v)``, which in 6
+    steps cannot reach the bound) 0.013 sd and 0.995-1.010 (affine), 0.015 sd and 0.983-1.006 (RBF). Moment
+    matching is exact per transform; what it approximates is the state distribution by a Gaussian, and a
+    policy that bends sharply over the state spread moves that error: another draw of the RBF centres
+    (seed 2) gives 0.054 sd and an sd ratio of 0.82 after 6 steps, the same for the plain composition of the
+    public transforms, which the fast step matches to rounding (the last test here)."""
     policy = make()
     xi = targets([0.3, -0.2], [-0.4, 0.1])
     with torch.no_grad():
@@ -183,8 +189,61 @@ def test_commands_equal_the_predicted_control(toy_gp):
     torch.testing.assert_close(S1[:, 2:, 2:], Vu, rtol=1e-12, atol=1e-14)
 
 
-def test_propagation_batched_equals_looped(toy_gp):
-    prop = Propagator(SPEC, rbf(), toy_gp.factors(), XI, 5)
+def test_incremental_commands_are_the_last_command_plus_the_step(toy_gp):
+    """For an incremental policy the command dims after a step are ``c + y`` with ``y = s u_max sin(v)``:
+    their mean and covariance, exactly, from the joint of ``[c, y]``."""
+    policy = affine(increment=0.4)
+    prop = Propagator(SPEC, policy, toy_gp.factors(), XI, 1)
+    xi = targets([0.3, -0.2])
+    m0, S0 = torch.tensor(SPEC.start_mean)[None], torch.tensor(SPEC.start_cov)[None]
+    with torch.no_grad():
+        m1, S1 = prop.step(m0, S0, xi)
+        from spmt_rl.moments import join, marginal, sin_moments, state_target_joint
+
+        z, Z, _ = state_target_joint(m0, S0, xi, XI, solved_cross=True)
+        pidx = [0, 1, 2, 3, 4, 5]
+        Mv, Vv, Jv = policy.pre_squash_moments(*marginal(z, Z, pidx))
+        z, Z = join(z, Z, Mv, Vv, Jv, pidx)
+        My, Vy, Jy = sin_moments(*marginal(z, Z, [8, 9]), [0, 1], 0.4 * policy.u_max, solved_cross=True)
+        z, Z = join(z, Z, My, Vy, Jy, [8, 9])
+        L = torch.zeros(2, z.shape[-1], dtype=DT)
+        L[0, 2] = L[1, 3] = L[0, 10] = L[1, 11] = 1.0  # c + y
+    torch.testing.assert_close(m1[:, 2:], z @ L.T, rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(S1[:, 2:, 2:], L @ Z @ L.T, rtol=1e-12, atol=1e-14)
+
+
+def test_incremental_policy_acts_on_the_last_command():
+    """``act`` adds its bounded step to the state's command and clips to the action bound; with ``A`` on
+    ``tau - x`` alone it holds still at ``x = tau`` for any target, inside the training range or far past it."""
+    policy = affine(scale=0.0, increment=0.5)
+    x = torch.tensor([[0.1, 0.2, 0.3, -0.95]], dtype=DT)
+    with torch.no_grad():
+        torch.testing.assert_close(policy.act(x, targets([0.5, 0.5])), x[:, 2:])  # theta = 0: holds still
+        policy.A[:, 4:] = torch.tensor([[2.0, 0.0], [0.0, -3.0]])
+        for tau in ([0.1, 0.2], [5.0, -7.0]):
+            state = torch.tensor([[*tau, 0.3, -0.4]], dtype=DT)
+            torch.testing.assert_close(policy.act(state, targets(tau)), state[:, 2:])
+        u = policy.act(x, targets([0.6, 0.2]))  # v = (1.0, 0.0) for the first, and the second at the bound
+        torch.testing.assert_close(u, torch.tensor([[0.3 + 0.5 * np.sin(1.0), -0.95]], dtype=DT))
+        u = policy.act(x, targets([0.1, 0.3]))  # v = (0, -0.3): -0.95 - 0.5 sin(0.3) is clipped to -1
+        torch.testing.assert_close(u, torch.tensor([[0.3, -1.0]], dtype=DT))
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, float("inf"), float("nan"), True, "1"])
+def test_incremental_policy_rejects_a_bad_increment(bad):
+    with pytest.raises(ValueError, match="increment"):
+        affine(increment=bad)
+
+
+def test_incremental_policy_needs_the_command_in_the_state():
+    spec = toy_spec(command_names=())
+    with pytest.raises(ValueError, match="command_names"):
+        AffinePolicy(PolicyFeatures(spec), increment=0.5)
+
+
+@pytest.mark.parametrize("increment", [None, 0.4], ids=["absolute", "increment"])
+def test_propagation_batched_equals_looped(toy_gp, increment):
+    prop = Propagator(SPEC, rbf(increment=increment), toy_gp.factors(), XI, 5)
     taus = [[0.3, -0.2], [-0.4, 0.1], [0.0, 0.6]]
     with torch.no_grad():
         batched = prop(SPEC.start_mean, SPEC.start_cov, targets(*taus))
@@ -195,7 +254,8 @@ def test_propagation_batched_equals_looped(toy_gp):
             torch.testing.assert_close(single.cost_means[0], batched.cost_means[b], rtol=1e-6, atol=1e-9)
 
 
-def test_objective_gradcheck(toy_gp):
+@pytest.mark.parametrize("increment", [None, 0.4], ids=["absolute", "increment"])
+def test_objective_gradcheck(toy_gp, increment):
     """``torch.autograd.gradcheck`` of the summed expected cost in the affine policy's parameters (the GP's
     noise raised 1000x, condition number about 1e4, so that the rounding in ``J`` is small against the
     finite differences' steps; measured: autograd and central differences agree to 6e-8)."""
@@ -203,7 +263,7 @@ def test_objective_gradcheck(toy_gp):
 
     gp = toy_gp
     factors = gp_factors(gp.train_inputs, gp.train_targets, gp.lengthscales, gp.signal_var, 1000 * gp.noise_var)
-    policy = affine(scale=0.5)
+    policy = affine(scale=0.5, increment=increment)
     prop = Propagator(SPEC, policy, factors, XI, 4)
     xi = targets([0.3, -0.2], [-0.4, 0.1])
 
@@ -226,7 +286,8 @@ def test_objective_gradcheck(toy_gp):
 
 def _reference_step(prop: Propagator, m, S, xi):
     """One step from the public contract functions and a general join: the joint of ``[x, tau - x, v, u,
-    delta]``, then ``x' = [x_m + delta, u]`` as the marginal of that linear map."""
+    delta]``, then ``x' = [x_m + delta, u]`` as the marginal of that linear map. For an incremental policy
+    the squash gives the step ``y`` and ``u = c + y`` is joined as a linear map of ``[c, y]``."""
     from spmt_rl.moments import cross_cov, gp_moments_from_factors, join, marginal, sin_moments, state_target_joint
 
     D, F = 4, 2
@@ -235,9 +296,17 @@ def _reference_step(prop: Propagator, m, S, xi):
     Mv, Vv, Jv = prop.policy.pre_squash_moments(*marginal(z, Z, pidx))
     z, Z = join(z, Z, Mv, Vv, Jv, pidx)
     vidx = [2 * D, 2 * D + 1]
-    Mu, Vu, Ju = sin_moments(*marginal(z, Z, vidx), list(range(F)), prop.policy.u_max, solved_cross=True)
+    Mu, Vu, Ju = sin_moments(*marginal(z, Z, vidx), list(range(F)), prop.policy.output_scale, solved_cross=True)
     z, Z = join(z, Z, Mu, Vu, Ju, vidx)
     uidx = [2 * D + F, 2 * D + F + 1]
+    if prop.policy.increment is not None:  # u = c + y, with c = x[2:4] and y = z[uidx]
+        cy = [2, 3, *uidx]
+        Lu = torch.tensor([[1.0, 0.0, 1.0, 0.0], [0.0, 1.0, 0.0, 1.0]], dtype=DT)
+        mc, Sc = marginal(z, Z, cy)
+        C = Z[..., :, cy] @ Lu.T  # cov[z, u]
+        z = torch.cat([z, mc @ Lu.T], -1)
+        Z = torch.cat([torch.cat([Z, C], -1), torch.cat([C.mT, Lu @ Sc @ Lu.T], -1)], -2)
+        uidx = [2 * D + 2 * F, 2 * D + 2 * F + 1]
     gidx = [0, 1, 2, 3, *uidx]
     Md, Vd, Jd = gp_moments_from_factors(*marginal(z, Z, gidx), *prop.factors, solved_cross=True)
     C = cross_cov(Z, Jd, gidx)  # cov[z, delta]
@@ -249,7 +318,8 @@ def _reference_step(prop: Propagator, m, S, xi):
     return z @ L.T, L @ Z @ L.T
 
 
-@pytest.mark.parametrize("make", [affine, rbf])
+@pytest.mark.parametrize("make", [affine, rbf, lambda: affine(increment=0.4), lambda: rbf(increment=0.4)],
+                         ids=["affine", "rbf", "affine-increment", "rbf-increment"])
 def test_fast_step_equals_composition_of_public_transforms(toy_gp, make):
     policy = make()
     prop = Propagator(SPEC, policy, toy_gp.factors(), XI, 2)
