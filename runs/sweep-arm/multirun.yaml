@@ -6,7 +6,7 @@ hydra:
     subdir: ${hydra:runtime.choices.experiment}${spmt_rl_tag:${hydra.job.override_dirname}}-seed${seed}
   launcher:
     _target_: hydra_plugins.hydra_joblib_launcher.joblib_launcher.JoblibLauncher
-    n_jobs: 2
+    n_jobs: 1
     backend: null
     prefer: processes
     require: null
@@ -122,10 +122,10 @@ hydra:
   overrides:
     hydra:
     - hydra.sweep.dir=runs/sweep-arm
-    - hydra.launcher.n_jobs=2
+    - hydra.launcher.n_jobs=1
     - hydra.mode=MULTIRUN
     task:
-    - experiment=arm-tower
+    - experiment=arm-tower-block2,arm-tower-block3
     - seed=range(5)
   job:
     name: sweep
@@ -163,7 +163,7 @@ hydra:
       provider: schema
     output_dir: ???
     choices:
-      experiment: arm-tower
+      experiment: cartpole-exp1
       hydra/env: default
       hydra/callbacks: null
       hydra/job_logging: default
@@ -175,37 +175,16 @@ hydra:
       hydra/output: default
   verbose: false
 experiment:
-  env_id: SPMTLynxArm-v0
+  env_id: SPMTCartPole-v0
   agent:
     training_targets:
-    - - 0.15
-      - -0.06
-      - 0.0645
-    - - 0.15
-      - -0.06
-      - 0.1505
-    - - 0.15
-      - -0.06
-      - 0.19349999999999998
+    - - -1.0
+    - - -0.5
+    - - 0.0
+    - - 0.5
+    - - 1.0
     target_cov:
-    - - 0.00046224999999999993
-      - 0.0
-      - 0.0
-      - 0.0
-      - 0.0
-      - 0.0
-      - 0.0
-    - - 0.0
-      - 0.00046224999999999993
-      - 0.0
-      - 0.0
-      - 0.0
-      - 0.0
-      - 0.0
-    - - 0.0
-      - 0.0
-      - 0.00046224999999999993
-      - 0.0
+    - - 0.010000000000000002
       - 0.0
       - 0.0
       - 0.0
@@ -213,6 +192,7 @@ experiment:
       - 0.0
       - 0.0
       - 0.0
+    - - 0.0
       - 0.0
       - 0.0
       - 0.0
@@ -220,60 +200,38 @@ experiment:
       - 0.0
       - 0.0
       - 0.0
-      - 0.0
-      - 0.0
-      - 0.0
-    - - 0.0
-      - 0.0
-      - 0.0
-      - 0.0
-      - 0.0
-      - 0.0
-      - 0.0
-    - - 0.0
-      - 0.0
-      - 0.0
-      - 0.0
-      - 0.0
-      - 0.0
-      - 0.0
-    policy: affine
+    policy: rbf
     squash: sin
     num_basis: 100
     horizon: null
     seed: 0
     policy_iters: 150
-    policy_stall_rtol: null
+    policy_stall_rtol: 0.0001
     policy_stall_iters: 10
-    policy_restarts: 0
+    policy_restarts: 1
     restart_noise: 0.1
-    restart_trials: null
+    restart_trials: 4
+    beam_size: 1
+    beam_trials: 0
     gp_iters: 100
     target_selection: utility
     target_curriculum: 0
     target_proposal: null
-    approach_offset:
-    - 0.0
-    - 0.0
-    - 0.03
-    approach_steps: 2
+    approach_offset: null
+    approach_steps: 0
     proposal_candidates: 13
     max_training_targets: 8
     sparse_threshold: 300
     num_inducing: 300
-    random_rollouts: 5
+    random_rollouts: 1
     search_workers: 1
     threads: 1
-    compile: false
+    compile: true
     extra: {}
-  trials: 16
+  trials: 20
   independent: false
-  env_kwargs:
-    release_height: 0.008
-    observe_command: true
-    level_weight: 0.043
-  description: 'tower building: arm-stack-release with the last servo command in the
-    state, a level gripper and an approach from 3 cm above'
+  env_kwargs: {}
+  description: 'Experiment 1: five targets, Xi = diag(0.1^2, 0, 0, 0), 20 trials'
   covered: 1.2
 seed: 0
 rollouts: null
