@@ -225,7 +225,9 @@ class SPMTLynxArmEnv(gym.Env):
     ## Info
 
     ``block_position`` (ground truth when the observation was taken), ``tracked``, ``tracked_pixels``,
-    ``distance`` and ``cost`` (of the tracked position), ``true_distance``, ``n_blocks``, ``time``,
+    ``distance`` and ``cost`` (of the tracked position), ``true_distance``, ``aim_distance`` (of the tracked
+    position to the point ``release_height`` above the resting goal, where a learner aims; equal to
+    ``distance`` when ``release_height`` is 0), ``n_blocks``, ``time``,
     ``tower_intact`` (no tower block moved by more than ``b / 4``), ``released``, ``stacked`` (the
     released block rests on the intact tower, within ``b / 2`` of its axis and ``b / 4`` of the goal
     height) and, from the release on, ``rest_position`` (ground truth after settling).
@@ -504,6 +506,7 @@ class SPMTLynxArmEnv(gym.Env):
             "distance": d,
             "cost": float(1.0 - np.exp(-0.5 * d**2 / self.cost_width**2)),
             "true_distance": float(np.linalg.norm(truth - self._goal)),
+            "aim_distance": float(np.linalg.norm(self._estimate - self._goal - [0.0, 0.0, self.release_height])),
             "n_blocks": self._n_blocks,
             "time": self._time,
             "tower_intact": self._tower_intact,

@@ -121,8 +121,9 @@ def _pool(rows: Sequence[dict]) -> dict[str, list[dict]]:
 
 
 def arm_report(rows: Sequence[dict]) -> str:
-    """A Markdown table of arm runs pooled over seeds: per block the seed-averaged mean final distance (cm)
-    and the stacks pooled over seeds, then the complete towers pooled (``spmt-rl report`` on arm runs)."""
+    """A Markdown table of arm runs pooled over seeds: per block the seed-averaged mean final distance (cm) to
+    the resting goal, then to the aim ``release_height`` above it where the runs have one and record it, and
+    the stacks pooled over seeds, then the complete towers pooled (``spmt-rl report`` on arm runs)."""
     blocks = sorted({b for r in rows for b in r["blocks"]}, key=lambda b: int(b.removeprefix("block")))
     head = ["experiment", "seeds", *blocks, "towers complete"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -134,7 +135,10 @@ def arm_report(rows: Sequence[dict]) -> str:
                 cells.append("–")
                 continue
             d = np.mean([h["final_distance"] for h in have]) * 100
-            cells.append(f"{d:.2f} cm, {sum(h['stacked'] for h in have)}/{sum(h['rollouts'] for h in have)}")
+            aim = [h["final_aim_distance"] for h in have if "final_aim_distance" in h]
+            at_aim = (f" (aim {np.mean(aim) * 100:.2f} cm)" if len(aim) == len(have)
+                      and any(a != h["final_distance"] for a, h in zip(aim, have, strict=True)) else "")
+            cells.append(f"{d:.2f} cm{at_aim}, {sum(h['stacked'] for h in have)}/{sum(h['rollouts'] for h in have)}")
         towers = [r["towers"] for r in rs if "towers" in r]
         tw = f"{sum(t['complete'] for t in towers)}/{sum(t['towers'] for t in towers)}" if towers else "-"
         seeds = ", ".join(str(r["seed"]) for r in rs)
@@ -242,11 +246,12 @@ def evaluate_arm(run_dir: Path, agent, env, preset: str | None, rollouts: int, s
     per_block = {}
     for block in blocks:
         goal = np.array(block_goal(block))
-        eps = [rollout(env, policy, goal, H, seed=int(rng.integers(2**31 - 1)), info_keys=("distance", "true_distance"),
+        eps = [rollout(env, policy, goal, H, seed=int(rng.integers(2**31 - 1)), info_keys=("distance", "true_distance", "aim_distance"),
                        target_offsets=getattr(agent, "target_offsets", None))
                for _ in range(rollouts)]  # fmt: skip
         dist = np.concatenate([e.info["distance"] for e in eps])  # (R, H + 1)
         true_dist = np.concatenate([e.info["true_distance"] for e in eps])
+        aim_dist = np.concatenate([e.info["aim_distance"] for e in eps])
         per_block[f"block{block}"] = r = {
             "goal": goal.tolist(),
             "trained": tuple(np.round(goal, 6)) in trained,
@@ -256,6 +261,8 @@ def evaluate_arm(run_dir: Path, agent, env, preset: str | None, rollouts: int, s
             "true_distance_se95": se95(true_dist).tolist(),
             "final_distance": float(dist[:, -1].mean()),
             "final_true_distance": float(true_dist[:, -1].mean()),
+            "aim_distance_mean": aim_dist.mean(0).tolist(),
+            "final_aim_distance": float(aim_dist[:, -1].mean()),
             "stacked": int(sum(bool(e.final_info.get("stacked", False)) for e in eps)),
             "tower_intact": int(sum(bool(e.final_info.get("tower_intact", True)) for e in eps)),
             "rollouts": len(eps),

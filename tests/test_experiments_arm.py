@@ -44,6 +44,7 @@ def test_evaluate_arm_writes_results_and_figures(env, tmp_path):
         home = np.array([0.187, 0.0, 0.135])
         assert r["final_true_distance"] == pytest.approx(np.linalg.norm(home - block_goal(j)), abs=0.03)
         assert 0 <= r["stacked"] <= 2
+        assert r["final_aim_distance"] == r["final_distance"]  # no release height: the aim is the goal
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["blocks"]["block3"]["final_distance"] == res["blocks"]["block3"]["final_distance"]
     assert (tmp_path / "figures" / "distance.png").stat().st_size > 1000
@@ -95,19 +96,25 @@ def test_arm_report_pools_seeds_per_block_and_towers(tmp_path):
     over seeds) is written; cart-pole and arm runs together are refused."""
     from spmt_rl.experiments.cli import report
 
-    def run(seed, d2, d6, stacked, complete):
+    def run(seed, d2, d6, stacked, complete, preset="arm-tower", aim=None):
         blocks = {f"block{j}": {"final_distance": d, "stacked": stacked, "rollouts": 10, "trained": j == 2,
                                 "distance_mean": [0.2, d, d]}
                   for j, d in ((2, d2), (6, d6))}  # fmt: skip
-        r = {"preset": "arm-tower", "seed": seed, "config": {}, "time": [0.0, 0.5, 1.0], "blocks": blocks,
+        if aim is not None:
+            for b in blocks.values():
+                b["final_aim_distance"] = b["final_distance"] - aim
+        r = {"preset": preset, "seed": seed, "config": {}, "time": [0.0, 0.5, 1.0], "blocks": blocks,
              "towers": {"complete": complete, "towers": 10}}
         (tmp_path / f"s{seed}").mkdir()
         (tmp_path / f"s{seed}" / "results.json").write_text(json.dumps(r))
 
     run(0, 0.010, 0.020, 8, 3)
     run(1, 0.006, 0.010, 6, 1)
+    run(2, 0.012, 0.016, 7, 0, preset="arm-stack-release", aim=0.004)  # with the distance to the aim
+    run(3, 0.010, 0.012, 9, 1, preset="arm-stack-release", aim=0.004)
     table = report([tmp_path], tmp_path / "fig.png")
     assert "| arm-tower | 0, 1 | 0.80 cm, 14/20 | 1.50 cm, 14/20 | 4/20 |" in table
+    assert "| arm-stack-release | 2, 3 | 1.10 cm (aim 0.70 cm), 16/20 | 1.40 cm (aim 1.00 cm), 16/20 | 1/20 |" in table
     assert (tmp_path / "fig.png").stat().st_size > 0
     (tmp_path / "cp").mkdir()
     (tmp_path / "cp" / "results.json").write_text(json.dumps({"preset": "cartpole-exp1", "seed": 0}))

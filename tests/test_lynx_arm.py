@@ -78,6 +78,7 @@ def test_release_height_moves_the_learners_aim_not_the_goal():
         s = env.goal_spec
         np.testing.assert_allclose(s.target_state(s.target_from_goal(goal)), goal + [0, 0, 0.008])
         assert info["distance"] == pytest.approx(np.linalg.norm(obs["observation"] - goal))
+        assert info["aim_distance"] == pytest.approx(np.linalg.norm(obs["observation"] - goal - [0, 0, 0.008]))
     finally:
         env.close()
     for bad in (-0.001, B):
@@ -190,11 +191,13 @@ def test_info_contents(env):
         "distance",
         "cost",
         "true_distance",
+        "aim_distance",
         "n_blocks",
     ):
         assert key in info
     assert info["tracked"] is True and info["n_blocks"] == 4
     assert info["distance"] == pytest.approx(np.linalg.norm(obs["observation"] - obs["desired_goal"]))
+    assert info["aim_distance"] == info["distance"]  # release_height 0: the aim is the resting goal
     # ground truth is only in info; the observation is the (close) tracked estimate
     assert np.linalg.norm(obs["observation"] - info["block_position"]) < 0.01
 
