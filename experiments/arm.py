@@ -220,6 +220,10 @@ def tower_test(agent, env, towers: int, seed: int, blocks: Sequence[int] = TEST_
     return summary, np.concatenate(small, axis=1).astype(np.uint8)
 
 
+#: the distances an arm evaluation records per step (see the env's info keys)
+_DISTANCES = ("distance", "true_distance", "aim_distance")
+
+
 def evaluate_arm(run_dir: Path, agent, env, preset: str | None, rollouts: int, seed: int,
                  blocks: Sequence[int] | None = None, towers: int | None = None) -> dict:
     """Test an arm run's policy (see the module docstring); write and return ``results.json``'s contents.
@@ -246,7 +250,7 @@ def evaluate_arm(run_dir: Path, agent, env, preset: str | None, rollouts: int, s
     per_block = {}
     for block in blocks:
         goal = np.array(block_goal(block))
-        eps = [rollout(env, policy, goal, H, seed=int(rng.integers(2**31 - 1)), info_keys=("distance", "true_distance", "aim_distance"),
+        eps = [rollout(env, policy, goal, H, seed=int(rng.integers(2**31 - 1)), info_keys=_DISTANCES,
                        target_offsets=getattr(agent, "target_offsets", None))
                for _ in range(rollouts)]  # fmt: skip
         dist = np.concatenate([e.info["distance"] for e in eps])  # (R, H + 1)
