@@ -125,7 +125,7 @@ hydra:
     - hydra.launcher.n_jobs=1
     - hydra.mode=MULTIRUN
     task:
-    - experiment=arm-tower-block2,arm-tower-block3
+    - experiment=arm-tower-block4,arm-tower-block5,arm-tower-block6
     - seed=range(5)
   job:
     name: sweep
@@ -202,6 +202,7 @@ experiment:
       - 0.0
     policy: rbf
     squash: sin
+    policy_increment: null
     num_basis: 100
     horizon: null
     seed: 0

@@ -1,0 +1,2 @@
+- experiment=arm-tower-block2
+- seed=2

@@ -1,0 +1,2 @@
+- experiment=arm-tower-block3
+- seed=4

@@ -1,0 +1,2 @@
+- experiment=arm-tower-block4
+- seed=2

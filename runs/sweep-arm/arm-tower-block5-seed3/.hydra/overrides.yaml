@@ -1,0 +1,2 @@
+- experiment=arm-tower-block5
+- seed=3

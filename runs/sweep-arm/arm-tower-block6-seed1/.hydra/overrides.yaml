@@ -1,0 +1,2 @@
+- experiment=arm-tower-block6
+- seed=1
