@@ -171,28 +171,11 @@ def test_propagation_matches_monte_carlo(toy_gp, make):
     assert ratio.min() > 0.94 and ratio.max() < 1.06, ratio
 
 
-def test_commands_equal_the_predicted_control(toy_gp):
-    """After a step the command dims' moments are the control's: mean and covariance of ``u``, exactly."""
-    policy = affine()
-    prop = Propagator(SPEC, policy, toy_gp.factors(), XI, 1)
-    xi = targets([0.3, -0.2])
-    m0, S0 = torch.tensor(SPEC.start_mean)[None], torch.tensor(SPEC.start_cov)[None]
-    with torch.no_grad():
-        m1, S1 = prop.step(m0, S0, xi)
-        from spmt_rl.moments import marginal, sin_moments, state_target_joint
-
-        z, Z, _ = state_target_joint(m0, S0, xi, XI, solved_cross=True)
-        pidx = [0, 1, 2, 3, 4, 5]
-        Mv, Vv, _ = policy.pre_squash_moments(*marginal(z, Z, pidx))
-        Mu, Vu, _ = sin_moments(Mv, Vv, [0, 1], policy.u_max, solved_cross=True)
-    torch.testing.assert_close(m1[:, 2:], Mu, rtol=1e-12, atol=1e-14)
-    torch.testing.assert_close(S1[:, 2:, 2:], Vu, rtol=1e-12, atol=1e-14)
-
-
-def test_incremental_commands_are_the_last_command_plus_the_step(toy_gp):
-    """For an incremental policy the command dims after a step are ``c + y`` with ``y = s u_max sin(v)``:
-    their mean and covariance, exactly, from the joint of ``[c, y]``."""
-    policy = affine(increment=0.4)
+@pytest.mark.parametrize("increment", [None, 0.4], ids=["absolute", "increment"])
+def test_commands_equal_the_predicted_control(toy_gp, increment):
+    """After a step the command dims' moments are the control's, exactly: those of ``u = u_max sin(v)``, or
+    for an incremental policy of ``u = c + y`` with ``y = s u_max sin(v)``, from the joint of ``[c, y]``."""
+    policy = affine(increment=increment)
     prop = Propagator(SPEC, policy, toy_gp.factors(), XI, 1)
     xi = targets([0.3, -0.2])
     m0, S0 = torch.tensor(SPEC.start_mean)[None], torch.tensor(SPEC.start_cov)[None]
@@ -204,10 +187,13 @@ def test_incremental_commands_are_the_last_command_plus_the_step(toy_gp):
         pidx = [0, 1, 2, 3, 4, 5]
         Mv, Vv, Jv = policy.pre_squash_moments(*marginal(z, Z, pidx))
         z, Z = join(z, Z, Mv, Vv, Jv, pidx)
-        My, Vy, Jy = sin_moments(*marginal(z, Z, [8, 9]), [0, 1], 0.4 * policy.u_max, solved_cross=True)
+        scale = policy.u_max * (1.0 if increment is None else increment)
+        My, Vy, Jy = sin_moments(*marginal(z, Z, [8, 9]), [0, 1], scale, solved_cross=True)
         z, Z = join(z, Z, My, Vy, Jy, [8, 9])
         L = torch.zeros(2, z.shape[-1], dtype=DT)
-        L[0, 2] = L[1, 3] = L[0, 10] = L[1, 11] = 1.0  # c + y
+        L[0, 10] = L[1, 11] = 1.0  # y
+        if increment is not None:
+            L[0, 2] = L[1, 3] = 1.0  # c + y
     torch.testing.assert_close(m1[:, 2:], z @ L.T, rtol=1e-12, atol=1e-14)
     torch.testing.assert_close(S1[:, 2:, 2:], L @ Z @ L.T, rtol=1e-12, atol=1e-14)
 
