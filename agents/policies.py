@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import numpy as np
 import torch
 from gpytorch.constraints import Positive
 from torch import Tensor, nn
@@ -27,7 +28,7 @@ from spmt_rl.moments import affine_moments, gp_moments_prepared, prepare_gp
 from spmt_rl.moments.transforms import sat_core, sin_core
 from spmt_rl.spec import GoalEnvSpec
 
-__all__ = ["AffinePolicy", "Policy", "PolicyFeatures", "RBFPolicy", "make_policy"]
+__all__ = ["AffinePolicy", "Policy", "PolicyFeatures", "RBFPolicy", "check_increment", "make_policy"]
 
 _DT = torch.float64
 
@@ -75,6 +76,20 @@ class PolicyFeatures:
                           self._half(target_state - state, self.plain_diff_dims)], -1)
 
 
+def check_increment(increment, spec: GoalEnvSpec, name: str = "increment") -> float | None:
+    """The step bound of an incremental policy (:class:`Policy`) as a float, or None; ``ValueError`` naming
+    ``name`` for a value that is not a positive finite number, or where the state holds no command per action."""
+    if increment is None:
+        return None
+    if isinstance(increment, bool) or not isinstance(increment, int | float | np.integer | np.floating) \
+            or not 0 < float(increment) < float("inf"):
+        raise ValueError(f"{name} must be a positive finite number or None, got {increment!r}")
+    if len(spec.command_dims) != spec.action_dim:
+        raise ValueError(f"{name} needs the last command in the env's state (its spec's command_names, one per "
+                         "action); this state has none")
+    return float(increment)
+
+
 class Policy(nn.Module):
     """Base class: a map from the policy input `(..., P)` to pre-squash controls `(..., F)`.
 
@@ -97,15 +112,7 @@ class Policy(nn.Module):
         spec = features.spec
         self.register_buffer("u_max", torch.tensor(spec.action_bound, dtype=_DT, device=device))
         self.input_dim, self.output_dim = features.dim, spec.action_dim
-        self.increment = None
-        if increment is not None:
-            if isinstance(increment, bool) or not isinstance(increment, (int, float)) or not (
-                    0 < float(increment) < float("inf")):
-                raise ValueError(f"increment must be a positive finite number or None, got {increment!r}")
-            if len(spec.command_dims) != spec.action_dim:
-                raise ValueError("an incremental policy needs the last command in the state (the spec's "
-                                 "command_names, one per action)")
-            self.increment = float(increment)
+        self.increment = check_increment(increment, spec)
         self.command_dims = tuple(spec.command_dims)
 
     @property

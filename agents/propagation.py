@@ -161,7 +161,8 @@ class Propagator:
         if self._increment:
             self._c_idx = ix(list(policy.command_dims))
             self._y_idx = ix(list(range(z2 + F, z2 + 2 * F)))
-            self._cy_sq = (torch.cat([self._c_idx, self._y_idx])[:, None], torch.cat([self._c_idx, self._y_idx])[None])
+            cy = torch.cat([self._c_idx, self._y_idx])
+            self._cy_sq = (cy[:, None], cy[None])
         u0 = z2 + (2 if self._increment else 1) * F  # the controls' first row in z
         self._gp_idx = ix(plain + trig_x + list(range(u0, u0 + F)))
         # with command dims: x' = L [x; u; delta], L (D, D + F + E) adding delta to the modelled dims and

@@ -36,7 +36,7 @@ from spmt_rl.spec import GoalEnvSpec, contains_bool
 
 from .callbacks import CheckpointCallback, ProgressCallback, TensorBoardCallback
 from .checkpoint import previous_checkpoint, read_checkpoint, restore_agent, save_checkpoint
-from .policies import SQUASHES, Policy, PolicyFeatures, make_policy
+from .policies import SQUASHES, Policy, PolicyFeatures, check_increment, make_policy
 from .propagation import Propagator, Trajectory
 from .workers import ObjectiveWorkers
 
@@ -205,14 +205,7 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
         raise ValueError(f"unknown policy {cfg.policy!r}; choose one of {POLICIES}")
     if cfg.squash not in SQUASHES:
         raise ValueError(f"unknown squash {cfg.squash!r}; choose one of {SQUASHES}")
-    if cfg.policy_increment is not None:
-        inc = cfg.policy_increment
-        if isinstance(inc, bool) or not isinstance(inc, int | float | np.integer | np.floating) \
-                or not 0 < float(inc) < float("inf"):
-            raise ValueError(f"policy_increment must be a positive finite number or None, got {inc!r}")
-        if len(spec.command_dims) != spec.action_dim:
-            raise ValueError("policy_increment needs the last command in the env's state (its spec's "
-                             "command_names, one per action); this env's state has none")
+    increment = check_increment(cfg.policy_increment, spec, "policy_increment")
     if cfg.target_selection not in TARGET_STRATEGIES:
         raise ValueError(f"target_selection must be one of {TARGET_STRATEGIES}, got {cfg.target_selection!r}")
     for name in ("num_basis", "policy_iters", "policy_stall_iters", "gp_iters", "sparse_threshold", "num_inducing",
@@ -275,7 +268,7 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
                          f"{cfg.policy_restarts} and {cfg.restart_noise}")  # fmt: skip
     return replace(cfg, training_targets=targets.tolist(), target_cov=xi.tolist(), horizon=horizon, seed=int(cfg.seed),
                    approach_offset=offset, approach_steps=int(cfg.approach_steps),
-                   policy_increment=None if cfg.policy_increment is None else float(cfg.policy_increment))
+                   policy_increment=increment)
 
 
 def proposal_grid(spec: GoalEnvSpec, per_coordinate: int) -> np.ndarray:

@@ -253,24 +253,16 @@ def evaluate_arm(run_dir: Path, agent, env, preset: str | None, rollouts: int, s
         eps = [rollout(env, policy, goal, H, seed=int(rng.integers(2**31 - 1)), info_keys=_DISTANCES,
                        target_offsets=getattr(agent, "target_offsets", None))
                for _ in range(rollouts)]  # fmt: skip
-        dist = np.concatenate([e.info["distance"] for e in eps])  # (R, H + 1)
-        true_dist = np.concatenate([e.info["true_distance"] for e in eps])
-        aim_dist = np.concatenate([e.info["aim_distance"] for e in eps])
-        per_block[f"block{block}"] = r = {
-            "goal": goal.tolist(),
-            "trained": tuple(np.round(goal, 6)) in trained,
-            "distance_mean": dist.mean(0).tolist(),
-            "distance_se95": se95(dist).tolist(),
-            "true_distance_mean": true_dist.mean(0).tolist(),
-            "true_distance_se95": se95(true_dist).tolist(),
-            "final_distance": float(dist[:, -1].mean()),
-            "final_true_distance": float(true_dist[:, -1].mean()),
-            "aim_distance_mean": aim_dist.mean(0).tolist(),
-            "final_aim_distance": float(aim_dist[:, -1].mean()),
+        per_block[f"block{block}"] = r = {"goal": goal.tolist(), "trained": tuple(np.round(goal, 6)) in trained}
+        for key in _DISTANCES:
+            d = np.concatenate([e.info[key] for e in eps])  # (R, H + 1)
+            r.update({f"{key}_mean": d.mean(0).tolist(), f"{key}_se95": se95(d).tolist(),
+                      f"final_{key}": float(d[:, -1].mean())})
+        r.update({
             "stacked": int(sum(bool(e.final_info.get("stacked", False)) for e in eps)),
             "tower_intact": int(sum(bool(e.final_info.get("tower_intact", True)) for e in eps)),
             "rollouts": len(eps),
-        }
+        })
         log.info("block %d: final distance %.4f m (true %.4f m), stacked %d/%d", block, r["final_distance"],
                  r["final_true_distance"], r["stacked"], r["rollouts"])
     t = agent.spec.dt * np.arange(len(next(iter(per_block.values()))["distance_mean"]))
