@@ -28,7 +28,8 @@ from spmt_rl.moments import affine_moments, gp_moments_prepared, prepare_gp
 from spmt_rl.moments.transforms import sat_core, sin_core
 from spmt_rl.spec import GoalEnvSpec
 
-__all__ = ["AffinePolicy", "Policy", "PolicyFeatures", "RBFPolicy", "check_increment", "make_policy"]
+__all__ = ["AffinePolicy", "FeedbackPolicy", "Policy", "PolicyFeatures", "RBFPolicy", "check_feedback",
+           "check_increment", "cost_residual_map", "make_policy"]
 
 _DT = torch.float64
 
@@ -163,6 +164,80 @@ class AffinePolicy(Policy):
         return lambda mean, cov: affine_moments(mean, cov, A, b, solved_cross=True, validate=False)
 
 
+def check_feedback(spec: GoalEnvSpec) -> None:
+    """``ValueError`` where :class:`FeedbackPolicy` cannot act on ``spec``: a state with angles (their cost
+    residual is not linear in the state), or a cost that weighs nothing."""
+    if spec.angle_dims:
+        raise ValueError(f"the feedback policy needs a state without angles (its cost residual is linear in the "
+                         f"state), this one has {spec.angle_names}")
+    if not np.any(spec.cost_weight):
+        raise ValueError("the feedback policy needs a cost that weighs some state dimension; this cost_weight is zero")
+
+
+def cost_residual_map(features: PolicyFeatures) -> tuple[np.ndarray, np.ndarray]:
+    """``(E (R, P), e (R,))`` with ``E p + e = L (tau_s - x)`` for the policy input ``p`` of a state ``x``
+    and a state-space target ``tau_s``: the cost's residual, whose squared norm is the saturating cost's
+    exponent times ``cost_width^2``. ``L (R, D)`` holds the eigenvectors of the spec's cost weight ``W`` with
+    non-zero eigenvalues, scaled by their square roots, so that ``L^T L = W``.
+
+    The ``tau - x`` half of ``p`` holds ``tau_s - x`` on the non-command dims; on the command dims the
+    target is the spec's ``target_offset`` and ``x`` is read from the first half.
+    """
+    spec = features.spec
+    check_feedback(spec)
+    D, P = spec.state_dim, features.dim
+    lam, Q = np.linalg.eigh(spec.cost_weight)
+    keep = lam > 1e-12 * lam.max()
+    L = np.sqrt(lam[keep])[:, None] * Q[:, keep].T  # (R, D)
+    M, m = np.zeros((D, P)), np.zeros(D)  # tau_s - x = M p + m
+    half = len(features.plain_dims)
+    for j, i in enumerate(features.plain_diff_dims):
+        M[i, half + j] = 1.0
+    for i in spec.command_dims:
+        M[i, features.plain_dims.index(i)] = -1.0
+        m[i] = spec.target_offset[i]
+    return L @ M, L @ m
+
+
+class FeedbackPolicy(Policy):
+    """Error feedback on the cost's residual: ``v = K r``, ``r = L (tau_s - x)`` with ``L^T L`` the spec's
+    cost weight (:func:`cost_residual_map`); ``K: (F, R)``, initialised to ``init_scale * N(0, 1)``.
+
+    ``v`` is zero exactly where the cost is zero, ``r = 0``, whatever the target. As an incremental policy
+    (``increment=s``: ``u = c + s u_max squash(K r)``) it is an integral controller, whose rest points
+    are where ``K r = 0``: at the target itself (``r = 0``, for ``K`` of full column rank), the training
+    targets and every other one alike, wherever the loop is stable and the target reachable. Errors that
+    the model does not know, such as a servo's calibration, are then corrected from the observed state.
+    It is an affine map of the policy input (``A = K E``, ``b = K e``), so its moments are exact.
+    Needs a state without angles (:func:`check_feedback`).
+    """
+
+    def __init__(self, features: PolicyFeatures, *, init_scale: float = 0.0, generator=None, squash: str = "sin",
+                 increment: float | None = None, device=None):
+        super().__init__(features, squash=squash, increment=increment, device=device)
+        E, e = cost_residual_map(features)
+        self.register_buffer("residual_map", torch.as_tensor(E, dtype=_DT, device=device))
+        self.register_buffer("residual_offset", torch.as_tensor(e, dtype=_DT, device=device))
+        self.K = nn.Parameter(init_scale * torch.randn(self.output_dim, E.shape[0], generator=generator,
+                                                       dtype=_DT, device=device))  # fmt: skip
+
+    @property
+    def residual_dim(self) -> int:
+        """``R``: the rank of the cost weight."""
+        return self.residual_map.shape[0]
+
+    def residual(self, p: Tensor) -> Tensor:
+        """The cost residual `(..., R)` at policy inputs `(..., P)`."""
+        return p @ self.residual_map.T + self.residual_offset
+
+    def pre_squash(self, p: Tensor) -> Tensor:
+        return self.residual(p) @ self.K.T
+
+    def moments_fn(self):
+        A, b = self.K @ self.residual_map, self.K @ self.residual_offset
+        return lambda mean, cov: affine_moments(mean, cov, A, b, solved_cross=True, validate=False)
+
+
 class RBFPolicy(Policy):
     """RBF network: the mean of a deterministic GP, PILCO's ``conGP``.
 
@@ -236,11 +311,13 @@ def make_policy(
     kind: str, features: PolicyFeatures, *, num_basis: int = 100, centre_samples: Tensor | None = None,
     generator: torch.Generator | None = None, squash: str = "sin", increment: float | None = None, device=None,
 ) -> Policy:  # fmt: skip
-    """A policy by name: ``"rbf"`` (``num_basis`` centres from ``centre_samples (>= K, P)``, on their device) or
-    ``"affine"`` (on ``device``), with the squash ``"sin"`` or ``"sat"``, setting the control or, with
-    ``increment``, moving the last command (:class:`Policy`)."""
+    """A policy by name: ``"rbf"`` (``num_basis`` centres from ``centre_samples (>= K, P)``, on their device),
+    ``"affine"`` or ``"feedback"`` (:class:`FeedbackPolicy`; both on ``device``), with the squash ``"sin"`` or
+    ``"sat"``, setting the control or, with ``increment``, moving the last command (:class:`Policy`)."""
     if kind == "affine":
         return AffinePolicy(features, generator=generator, squash=squash, increment=increment, device=device)
+    if kind == "feedback":
+        return FeedbackPolicy(features, generator=generator, squash=squash, increment=increment, device=device)
     if kind == "rbf":
         if centre_samples is None or centre_samples.shape[0] < num_basis:
             raise ValueError(f"the RBF policy needs at least num_basis = {num_basis} centre samples")
@@ -251,4 +328,4 @@ def make_policy(
                            dtype=_DT, device=dev)  # fmt: skip
         return RBFPolicy(features, centre_samples[idx], lengthscale=ell, generator=generator, squash=squash,
                          increment=increment)
-    raise ValueError(f"unknown policy {kind!r}; choose 'rbf' or 'affine'")
+    raise ValueError(f"unknown policy {kind!r}; choose 'rbf', 'affine' or 'feedback'")

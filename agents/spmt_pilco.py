@@ -36,7 +36,7 @@ from spmt_rl.spec import GoalEnvSpec, contains_bool
 
 from .callbacks import CheckpointCallback, ProgressCallback, TensorBoardCallback
 from .checkpoint import previous_checkpoint, read_checkpoint, restore_agent, save_checkpoint
-from .policies import SQUASHES, Policy, PolicyFeatures, check_increment, make_policy
+from .policies import SQUASHES, Policy, PolicyFeatures, check_feedback, check_increment, make_policy
 from .propagation import Propagator, Trajectory
 from .workers import ObjectiveWorkers
 
@@ -46,7 +46,7 @@ log = logging.getLogger(__name__)
 _DT = torch.float64
 TARGET_STRATEGIES = ("utility", "round_robin", "random")
 TARGET_PROPOSALS = (None, "worst_predicted")
-POLICIES = ("rbf", "affine")
+POLICIES = ("rbf", "affine", "feedback")
 
 Callback = Callable[["SPMTPILCO", str, dict], "bool | None"]
 
@@ -58,7 +58,9 @@ class AgentConfig:
     Attributes:
         training_targets: `(n, T)` training targets (the user's target coordinates, e.g. cart positions).
         target_cov: `(D, D)` target covariance ``Xi`` in state space (zeros: deterministic targets).
-        policy: ``"rbf"`` or ``"affine"``.
+        policy: ``"rbf"``, ``"affine"`` or ``"feedback"`` (error feedback on the cost's residual, with no offset:
+            with ``policy_increment`` an integral controller that rests exactly at every target; a state
+            without angles; :class:`~spmt_rl.agents.policies.FeedbackPolicy`).
         squash: the bounded output map, ``"sin"`` (the default) or ``"sat"`` (PILCO's ``gSat``).
         policy_increment: None (the policy sets the control) or ``s > 0``: the policy moves the last command,
             ``u = c + s u_max squash(v)``, which needs the command in the state (the spec's ``command_names``).
@@ -203,6 +205,8 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
         raise ValueError(f"horizon {horizon} exceeds the env's time limit of {limit} steps")
     if cfg.policy not in POLICIES:
         raise ValueError(f"unknown policy {cfg.policy!r}; choose one of {POLICIES}")
+    if cfg.policy == "feedback":
+        check_feedback(spec)
     if cfg.squash not in SQUASHES:
         raise ValueError(f"unknown squash {cfg.squash!r}; choose one of {SQUASHES}")
     increment = check_increment(cfg.policy_increment, spec, "policy_increment")
@@ -218,8 +222,8 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
             or (cfg.beam_size > 1) != (cfg.beam_trials > 0):
         raise ValueError("beam_size and beam_trials go together: beam_size > 1 with beam_trials >= 1, or "
                          f"beam_size 1 with beam_trials 0; got {cfg.beam_size!r} and {cfg.beam_trials!r}")
-    if cfg.beam_size > 1 and cfg.policy == "affine":
-        raise ValueError("beam_size > 1 needs the RBF policy: the affine policy starts at zero, so every member "
+    if cfg.beam_size > 1 and cfg.policy != "rbf":
+        raise ValueError(f"beam_size > 1 needs the RBF policy: the {cfg.policy} policy starts at zero, so every member "
                          "of the beam would start, and stay, the same")
     if cfg.target_proposal not in TARGET_PROPOSALS:
         raise ValueError(f"target_proposal must be one of {TARGET_PROPOSALS}, got {cfg.target_proposal!r}")
@@ -311,7 +315,7 @@ class SPMTPILCO:
         env: a goal-conditioned env exposing ``unwrapped.goal_spec`` (:class:`GoalEnvSpec`).
         training_targets: sequence of targets (scalars for 1-D targets, or `(n, T)`).
         target_cov: `(D, D)` target covariance in state space, or None for zeros.
-        policy: ``"rbf"`` (default, 100 basis functions) or ``"affine"``.
+        policy: ``"rbf"`` (default, 100 basis functions), ``"affine"`` or ``"feedback"``.
         horizon: steps per rollout and prediction (default: the env's time limit).
         seed: seed of the agent's random choices.
         log_dir: run directory for TensorBoard logs and checkpoints (None: no logging, no checkpoints).

@@ -102,6 +102,12 @@ def _arm_stack(commands: int = 0, **agent) -> AgentConfig:
 # block is released 8 mm above its resting goal (docs/history.md, block stacking).
 _TOWER_ENV = {"release_height": _RELEASE_HEIGHT, "observe_command": True, "level_weight": BLOCK_SIZE}
 _APPROACH = dict(approach_offset=[0.0, 0.0, 0.03], approach_steps=2)
+# arm-tower-feedback: arm-tower with the feedback policy moving the last command by up to u_max a step,
+# u = c + u_max sin(K r), r the cost's residual (the block's offset from its aim and the gripper's tilt):
+# an integral controller that rests exactly where the cost is zero, at every target, so it reaches the
+# unseen block 6 as well as the training blocks, and corrects the servos' calibration errors from the
+# camera's view. A step bound of u_max / 2 was slower and stacked less (docs/history.md, block stacking).
+_FEEDBACK = dict(_ARM_RANDOM5, policy="feedback", policy_increment=1.0)
 
 
 PRESETS: dict[str, Preset] = {
@@ -141,6 +147,11 @@ PRESETS: dict[str, Preset] = {
         "SPMTLynxArm-v0", _arm_stack(commands=4, **_ARM_RANDOM5, **_APPROACH), trials=16, env_kwargs=_TOWER_ENV,
         description="tower building: arm-stack-release with the last servo command in the state, a level "
                     "gripper and an approach from 3 cm above",
+    ),
+    "arm-tower-feedback": Preset(
+        "SPMTLynxArm-v0", _arm_stack(commands=4, **_FEEDBACK, **_APPROACH), trials=16, env_kwargs=_TOWER_ENV,
+        description="tower building: arm-tower with the feedback policy, an integral controller on the cost's "
+                    "residual that rests exactly at every target",
     ),
     "arm-stack-narrow": Preset(
         "SPMTLynxArm-v0", _arm_stack(**_ARM), trials=16, env_kwargs={"cost_width": BLOCK_SIZE},

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from spmt_rl.agents.policies import AffinePolicy, PolicyFeatures, make_policy
+from spmt_rl.agents.policies import AffinePolicy, FeedbackPolicy, PolicyFeatures, cost_residual_map, make_policy
 from spmt_rl.agents.propagation import Propagator
 from spmt_rl.data import gp_inputs, transition_dataset
 from spmt_rl.gp import GPModel
@@ -60,6 +60,11 @@ def toy_gp():
 def affine(seed=1, scale=0.3, increment=None):
     return AffinePolicy(PolicyFeatures(SPEC), init_scale=scale, generator=torch.Generator().manual_seed(seed),
                         increment=increment)
+
+
+def feedback(seed=3, scale=0.5, increment=None, spec=SPEC):
+    return FeedbackPolicy(PolicyFeatures(spec), init_scale=scale, generator=torch.Generator().manual_seed(seed),
+                          increment=increment)
 
 
 def rbf(seed=2, lengthscale_scale=1.0, increment=None):
@@ -149,8 +154,8 @@ def monte_carlo(policy, gp, xi, horizon, n=40000, seed=3):
 
 
 @pytest.mark.parametrize("make", [affine, lambda: rbf(seed=5), lambda: affine(increment=0.15),
-                                  lambda: rbf(seed=5, increment=0.15)],
-                         ids=["affine", "rbf", "affine-increment", "rbf-increment"])
+                                  lambda: rbf(seed=5, increment=0.15), lambda: feedback(scale=1.0, increment=0.15)],
+                         ids=["affine", "rbf", "affine-increment", "rbf-increment", "feedback-increment"])
 def test_propagation_matches_monte_carlo(toy_gp, make):
     """Documented tolerance: |mean difference| < 0.05 MC sd and sds within 6 % over 6 steps, every state dim
     (the command dims included); the MC error of a mean is 0.005 sd and of an sd 0.4 %. Measured: 0.011 sd and
@@ -215,6 +220,80 @@ def test_incremental_policy_acts_on_the_last_command():
         torch.testing.assert_close(u, torch.tensor([[0.3, -1.0]], dtype=DT))
 
 
+# ----------------------------------------------------------------------------- the feedback policy
+LEVEL = np.array([0.0, 0.0, 0.3, -0.2])  # a cost on a linear function of the commands, as the arm's level cost
+LEVEL_SPEC = toy_spec(cost_weight=np.diag([1.0, 2.0, 0.0, 0.0]) + np.outer(LEVEL, LEVEL),
+                      target_offset=np.array([0.0, 0.0, 0.1, -0.3]))
+
+
+@pytest.mark.parametrize("spec", [SPEC, LEVEL_SPEC], ids=["position", "position-and-command"])
+def test_feedback_residual_is_the_cost_residual(spec):
+    """``E p + e = L (tau_s - x)`` with ``L^T L = W``: the residual's squared norm is the cost's quadratic form
+    ``(x - tau_s)^T W (x - tau_s)``, and the policy input gives it exactly (command dims read from the state)."""
+    feat = PolicyFeatures(spec)
+    E, e = cost_residual_map(feat)
+    assert E.shape == (np.linalg.matrix_rank(spec.cost_weight), feat.dim)
+    g = torch.Generator().manual_seed(4)
+    x = torch.randn(7, 4, generator=g, dtype=DT)
+    tau_s = torch.tensor(spec.target_state(0.8 * torch.randn(7, 2, generator=g, dtype=DT).numpy()))
+    r = feat(x, tau_s) @ torch.tensor(E).T + torch.tensor(e)
+    d = tau_s - x
+    torch.testing.assert_close(r.square().sum(-1), torch.einsum("bi,ij,bj->b", d, torch.tensor(spec.cost_weight), d),
+                               rtol=1e-12, atol=1e-14)
+    pol = feedback(spec=spec, scale=1.0)
+    torch.testing.assert_close(pol.pre_squash(feat(x, tau_s)), r @ pol.K.detach().T, rtol=1e-12, atol=1e-14)
+
+
+def test_feedback_policy_rests_exactly_at_every_target():
+    """The incremental feedback policy holds still wherever the cost is zero, for any ``K``: at ``p = tau`` with
+    the commands where the cost wants them, inside the training range and far past it, and moves elsewhere."""
+    policy = feedback(scale=2.0, increment=0.5, spec=LEVEL_SPEC)
+    g = torch.Generator().manual_seed(5)
+    with torch.no_grad():
+        for tau in ([0.1, 0.2], [-0.9, 0.7], [5.0, -7.0]):
+            c = torch.tensor([0.4 + 0.1, 0.6 - 0.3], dtype=DT)  # LEVEL (c - offset) = 0
+            state = torch.tensor([[*tau, *c]], dtype=DT)
+            torch.testing.assert_close(policy.act(state, torch.tensor(LEVEL_SPEC.target_state(np.array(tau)))[None]),
+                                       state[:, 2:], rtol=0, atol=1e-15)
+            moved = state + 0.05 * torch.randn(1, 4, generator=g, dtype=DT)
+            u = policy.act(moved, torch.tensor(LEVEL_SPEC.target_state(np.array(tau)))[None])
+            assert (u - moved[:, 2:]).abs().max() > 1e-3
+
+
+def test_feedback_policy_moments_are_its_affine_map():
+    """The pre-squash moments are those of ``A = K E``, ``b = K e`` applied to the input (exact: it is linear),
+    checked against Monte Carlo of the same map (mean to 0.01 sd, covariance and input cross-covariance to 2 %)."""
+    from spmt_rl.moments import affine_moments
+
+    policy = feedback(scale=1.0, spec=LEVEL_SPEC)
+    g = torch.Generator().manual_seed(6)
+    P = policy.input_dim
+    m = torch.randn(P, generator=g, dtype=DT)
+    Lc = 0.3 * torch.randn(P, P, generator=g, dtype=DT)
+    S = Lc @ Lc.T + 0.01 * torch.eye(P, dtype=DT)
+    with torch.no_grad():
+        M, V, C = policy.pre_squash_moments(m, S)
+        A, b = policy.K @ policy.residual_map, policy.K @ policy.residual_offset
+        Ma, Va, Ca = affine_moments(m, S, A, b, solved_cross=True)
+        p = m + torch.randn(200000, P, generator=g, dtype=DT) @ torch.linalg.cholesky(S).T
+        v = policy.pre_squash(p)
+    torch.testing.assert_close((M, V, C), (Ma, Va, Ca), rtol=1e-12, atol=1e-14)
+    sd = v.std(0)
+    assert ((M - v.mean(0)).abs() / sd).max() < 0.01
+    torch.testing.assert_close(V, torch.cov(v.T), rtol=0.02, atol=0.02 * sd.max() ** 2)
+    cross = torch.cov(torch.cat([p, v], -1).T)[:P, P:]  # cov[p, v] = S (S^{-1} C)
+    torch.testing.assert_close(S @ C, cross, rtol=0.02, atol=0.02 * (S.diagonal().max() * sd.max() ** 2).sqrt())
+
+
+def test_feedback_policy_rejects_angles_and_a_zero_cost():
+    from spmt_rl.agents.policies import check_feedback
+
+    with pytest.raises(ValueError, match="without angles"):
+        check_feedback(toy_spec(angle_names=("p1",), cost_weight=np.eye(6)))
+    with pytest.raises(ValueError, match="cost_weight is zero"):
+        FeedbackPolicy(PolicyFeatures(toy_spec(cost_weight=np.zeros((4, 4)))))
+
+
 @pytest.mark.parametrize("bad", [0.0, -1.0, float("inf"), float("nan"), True, "1"])
 def test_incremental_policy_rejects_a_bad_increment(bad):
     with pytest.raises(ValueError, match="increment"):
@@ -227,9 +306,10 @@ def test_incremental_policy_needs_the_command_in_the_state():
         AffinePolicy(PolicyFeatures(spec), increment=0.5)
 
 
-@pytest.mark.parametrize("increment", [None, 0.4], ids=["absolute", "increment"])
-def test_propagation_batched_equals_looped(toy_gp, increment):
-    prop = Propagator(SPEC, rbf(increment=increment), toy_gp.factors(), XI, 5)
+@pytest.mark.parametrize("make", [rbf, lambda: rbf(increment=0.4), lambda: feedback(increment=0.4)],
+                         ids=["absolute", "increment", "feedback-increment"])
+def test_propagation_batched_equals_looped(toy_gp, make):
+    prop = Propagator(SPEC, make(), toy_gp.factors(), XI, 5)
     taus = [[0.3, -0.2], [-0.4, 0.1], [0.0, 0.6]]
     with torch.no_grad():
         batched = prop(SPEC.start_mean, SPEC.start_cov, targets(*taus))
@@ -240,16 +320,17 @@ def test_propagation_batched_equals_looped(toy_gp, increment):
             torch.testing.assert_close(single.cost_means[0], batched.cost_means[b], rtol=1e-6, atol=1e-9)
 
 
-@pytest.mark.parametrize("increment", [None, 0.4], ids=["absolute", "increment"])
-def test_objective_gradcheck(toy_gp, increment):
-    """``torch.autograd.gradcheck`` of the summed expected cost in the affine policy's parameters (the GP's
-    noise raised 1000x, condition number about 1e4, so that the rounding in ``J`` is small against the
+@pytest.mark.parametrize("make", [lambda: affine(scale=0.5), lambda: affine(scale=0.5, increment=0.4),
+                                  lambda: feedback(increment=0.4)], ids=["absolute", "increment", "feedback-increment"])
+def test_objective_gradcheck(toy_gp, make):
+    """``torch.autograd.gradcheck`` of the summed expected cost in the affine and feedback policies' parameters
+    (the GP's noise raised 1000x, condition number about 1e4, so that the rounding in ``J`` is small against the
     finite differences' steps; measured: autograd and central differences agree to 6e-8)."""
     from spmt_rl.moments import gp_factors
 
     gp = toy_gp
     factors = gp_factors(gp.train_inputs, gp.train_targets, gp.lengthscales, gp.signal_var, 1000 * gp.noise_var)
-    policy = affine(scale=0.5, increment=increment)
+    policy = make()
     prop = Propagator(SPEC, policy, factors, XI, 4)
     xi = targets([0.3, -0.2], [-0.4, 0.1])
 
@@ -263,11 +344,13 @@ def test_objective_gradcheck(toy_gp, increment):
 
     obj = Objective()
 
-    def J(A, b):
-        return torch.func.functional_call(obj, {"policy.A": A, "policy.b": b}, ())
+    names = [n for n, _ in policy.named_parameters()]
 
-    A0, b0 = policy.A.detach().clone().requires_grad_(), policy.b.detach().clone().requires_grad_()
-    assert torch.autograd.gradcheck(J, (A0, b0), eps=1e-4, atol=1e-6, rtol=1e-5)
+    def J(*values):
+        return torch.func.functional_call(obj, {f"policy.{n}": v for n, v in zip(names, values, strict=True)}, ())
+
+    start = tuple(p.detach().clone().requires_grad_() for p in policy.parameters())
+    assert torch.autograd.gradcheck(J, start, eps=1e-4, atol=1e-6, rtol=1e-5)
 
 
 def _reference_step(prop: Propagator, m, S, xi):
@@ -304,8 +387,9 @@ def _reference_step(prop: Propagator, m, S, xi):
     return z @ L.T, L @ Z @ L.T
 
 
-@pytest.mark.parametrize("make", [affine, rbf, lambda: affine(increment=0.4), lambda: rbf(increment=0.4)],
-                         ids=["affine", "rbf", "affine-increment", "rbf-increment"])
+@pytest.mark.parametrize("make", [affine, rbf, lambda: affine(increment=0.4), lambda: rbf(increment=0.4),
+                                  lambda: feedback(increment=0.4)],
+                         ids=["affine", "rbf", "affine-increment", "rbf-increment", "feedback-increment"])
 def test_fast_step_equals_composition_of_public_transforms(toy_gp, make):
     policy = make()
     prop = Propagator(SPEC, policy, toy_gp.factors(), XI, 2)
