@@ -173,6 +173,15 @@ PRESETS: dict[str, Preset] = {
         )
         for j in TEST_BLOCKS
     },
+    **{
+        f"arm-tower-feedback-block{j}": Preset(
+            "SPMTLynxArm-v0", AgentConfig([list(block_goal(j))], _xi(*(0.0,) * 7), **_FEEDBACK, **_APPROACH),
+            trials=10, env_kwargs=_TOWER_ENV,
+            description=f"per-block baseline of arm-tower-feedback: one feedback controller for block {j}, its "
+                        "settings, 10 trials (5 random)",
+        )
+        for j in TEST_BLOCKS
+    },
     "cartpole-tiny": Preset(
         "SPMTCartPole-v0",
         AgentConfig([[-0.5], [0.5]], _xi(0, 0, 0, 0), horizon=10, num_basis=10, policy_iters=5, gp_iters=30),
