@@ -162,6 +162,7 @@ def test_config_is_normalised_and_the_horizon_defaults_to_the_time_limit():
         (dict(target_cov=-np.eye(4)), ValueError, "positive semi-definite"),
         (dict(target_selection="best"), ValueError, "target_selection"),
         (dict(policy="mlp"), ValueError, "unknown policy"),
+        (dict(policy="feedback"), ValueError, "without angles"),
         (dict(squash="tanh"), ValueError, "squash"),
         (dict(policy_restarts=-1), ValueError, "policy_restarts"),
         (dict(horizon=41), ValueError, "time limit of 40"),
