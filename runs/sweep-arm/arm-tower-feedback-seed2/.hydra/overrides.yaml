@@ -1,0 +1,2 @@
+- experiment=arm-tower-feedback
+- seed=2
