@@ -125,7 +125,7 @@ hydra:
     - hydra.launcher.n_jobs=1
     - hydra.mode=MULTIRUN
     task:
-    - experiment=arm-tower-block4,arm-tower-block5,arm-tower-block6
+    - experiment=arm-tower-feedback-block2,arm-tower-feedback-block3,arm-tower-feedback-block4,arm-tower-feedback-block5,arm-tower-feedback-block6
     - seed=range(5)
   job:
     name: sweep

@@ -1,0 +1,2 @@
+- experiment=arm-tower-feedback-block2
+- seed=3

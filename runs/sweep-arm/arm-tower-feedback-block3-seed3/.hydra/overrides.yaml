@@ -1,0 +1,2 @@
+- experiment=arm-tower-feedback-block3
+- seed=3

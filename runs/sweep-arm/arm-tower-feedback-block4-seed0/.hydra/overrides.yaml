@@ -1,0 +1,2 @@
+- experiment=arm-tower-feedback-block4
+- seed=0

@@ -1,0 +1,2 @@
+- experiment=arm-tower-feedback-block5
+- seed=4

@@ -1,0 +1,2 @@
+- experiment=arm-tower-feedback-block6
+- seed=4
