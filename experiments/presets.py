@@ -106,8 +106,11 @@ _APPROACH = dict(approach_offset=[0.0, 0.0, 0.03], approach_steps=2)
 # u = c + u_max sin(K r), r the cost's residual (the block's offset from its aim and the gripper's tilt):
 # an integral controller that rests exactly where the cost is zero, at every target, so it reaches the
 # unseen block 6 as well as the training blocks, and corrects the servos' calibration errors from the
-# camera's view. A step bound of u_max / 2 was slower and stacked less (docs/history.md, block stacking).
-_FEEDBACK = dict(_ARM_RANDOM5, policy="feedback", policy_increment=1.0)
+# camera's view. A step bound of u_max / 2 was slower and stacked less. It climbs from the start over
+# several steps, so it aims above the tower for three steps, not two: with two, a block still below the
+# tower top at the tower's side struck it in 3 of 10 episodes at block 6 on one seed of five
+# (docs/history.md, block stacking).
+_FEEDBACK = dict(_ARM_RANDOM5, policy="feedback", policy_increment=1.0, **dict(_APPROACH, approach_steps=3))
 
 
 PRESETS: dict[str, Preset] = {
@@ -149,9 +152,9 @@ PRESETS: dict[str, Preset] = {
                     "gripper and an approach from 3 cm above",
     ),
     "arm-tower-feedback": Preset(
-        "SPMTLynxArm-v0", _arm_stack(commands=4, **_FEEDBACK, **_APPROACH), trials=16, env_kwargs=_TOWER_ENV,
+        "SPMTLynxArm-v0", _arm_stack(commands=4, **_FEEDBACK), trials=16, env_kwargs=_TOWER_ENV,
         description="tower building: arm-tower with the feedback policy, an integral controller on the cost's "
-                    "residual that rests exactly at every target",
+                    "residual that rests exactly at every target, aimed above the tower for 3 steps",
     ),
     "arm-stack-narrow": Preset(
         "SPMTLynxArm-v0", _arm_stack(**_ARM), trials=16, env_kwargs={"cost_width": BLOCK_SIZE},
@@ -175,7 +178,7 @@ PRESETS: dict[str, Preset] = {
     },
     **{
         f"arm-tower-feedback-block{j}": Preset(
-            "SPMTLynxArm-v0", AgentConfig([list(block_goal(j))], _xi(*(0.0,) * 7), **_FEEDBACK, **_APPROACH),
+            "SPMTLynxArm-v0", AgentConfig([list(block_goal(j))], _xi(*(0.0,) * 7), **_FEEDBACK),
             trials=10, env_kwargs=_TOWER_ENV,
             description=f"per-block baseline of arm-tower-feedback: one feedback controller for block {j}, its "
                         "settings, 10 trials (5 random)",
