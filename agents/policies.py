@@ -10,6 +10,9 @@ same for ``tau - x``, leaving out the command dimensions there (:attr:`GoalEnvSp
 already). For the cart-pole that is
 ``(x, x_dot, theta_dot, sin t, cos t, dx, dx_dot, dtheta_dot, sin dt, cos dt)`` with ``d. = tau. - x.``.
 
+Three policies: :class:`RBFPolicy` (PILCO's ``conGP``), :class:`AffinePolicy` (the paper's section 5.2)
+and :class:`FeedbackPolicy` (linear feedback on the cost's residual, with no offset).
+
 Each policy gives its pre-squash output's moments for a Gaussian input (the ``(M, V, S^{-1}C)``
 contract of :mod:`spmt_rl.moments`), and its deterministic value for real rollouts; the squash is
 applied by the caller (:meth:`Policy.squash_core` in the propagation, :meth:`Policy.act` in rollouts).
@@ -97,8 +100,8 @@ class Policy(nn.Module):
     With ``increment=s`` the policy moves the last command instead of setting the control:
     ``u = c + s u_max squash(v)``, where ``c`` is the state's command dims (:attr:`GoalEnvSpec.command_names
     <spmt_rl.spec.GoalEnvSpec.command_names>`, in the order of the actions). At ``squash(v) = 0`` it holds
-    still, so its fixed point is where ``v = 0``, which an affine ``v`` puts at ``x = tau`` for every target
-    with ``A`` acting on ``tau - x`` alone: it can extrapolate past the training targets. The sum is linear,
+    still, so its fixed point is where ``v = 0``; :class:`FeedbackPolicy` puts that where the cost is zero,
+    for every target, so it can extrapolate past the training targets. The sum is linear,
     so the moment matching stays exact; the env clips ``u`` to ``[-u_max, u_max]`` and :meth:`act` does the
     same, which the prediction does not know (it matters only where the command leaves the action range).
     """
