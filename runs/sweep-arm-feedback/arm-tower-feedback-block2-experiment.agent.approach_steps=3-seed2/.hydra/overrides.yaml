@@ -1,0 +1,3 @@
+- experiment=arm-tower-feedback-block2
+- seed=2
+- experiment.agent.approach_steps=3

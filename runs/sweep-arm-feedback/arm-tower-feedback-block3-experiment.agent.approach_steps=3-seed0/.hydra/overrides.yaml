@@ -1,0 +1,3 @@
+- experiment=arm-tower-feedback-block3
+- seed=0
+- experiment.agent.approach_steps=3

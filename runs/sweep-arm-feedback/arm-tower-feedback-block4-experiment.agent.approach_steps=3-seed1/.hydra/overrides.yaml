@@ -1,0 +1,3 @@
+- experiment=arm-tower-feedback-block4
+- seed=1
+- experiment.agent.approach_steps=3

@@ -1,0 +1,3 @@
+- experiment=arm-tower-feedback-block5
+- seed=4
+- experiment.agent.approach_steps=3

@@ -1,0 +1,3 @@
+- experiment=arm-tower-feedback-block6
+- seed=3
+- experiment.agent.approach_steps=3
