@@ -5,6 +5,7 @@ import json
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 from helpers import ScriptedPlacer
 
 from spmt_rl.agents.spmt_pilco import SPMTPILCO
@@ -120,3 +121,30 @@ def test_arm_report_pools_seeds_per_block_and_towers(tmp_path):
     (tmp_path / "cp" / "results.json").write_text(json.dumps({"preset": "cartpole-exp1", "seed": 0}))
     with pytest.raises(ValueError, match="separately"):
         report([tmp_path])
+
+
+def test_feedback_agent_on_the_arm_rests_at_an_unseen_block_and_survives_a_checkpoint(tmp_path):
+    """The tower preset's policy class on the real arm spec: the feedback policy moving the last command holds
+    still where the block is at its target and the gripper level (u_1 + u_2 + u_3 = 0), at the unseen block 6
+    as at a training block, for any gains; it moves elsewhere; a checkpoint gives the same actions."""
+    env = gym.make("SPMTLynxArm-v0", observe_command=True, level_weight=BLOCK_SIZE)
+    try:
+        agent = SPMTPILCO(env, [block_goal(j) for j in TRAIN_BLOCKS], None, policy="feedback", policy_increment=1.0,
+                          horizon=10, seed=0, progress=False)  # fmt: skip
+        assert agent.policy.residual_dim == 4
+        with torch.no_grad():
+            agent.policy.K.copy_(torch.randn(4, 4, generator=torch.Generator().manual_seed(0), dtype=torch.float64))
+        level = np.array([0.1, 0.3, -0.5, 0.2])
+        for j in (2, 6):
+            state = np.r_[block_goal(j), level]
+            np.testing.assert_allclose(agent.act(state, block_goal(j)), level, rtol=0, atol=1e-12)
+            assert np.abs(agent.act(state + np.r_[0.0, 0.0, 0.01, 0, 0, 0, 0], block_goal(j)) - level).max() > 1e-3
+        tilted = np.r_[block_goal(6), level + np.r_[0.0, 0.0, 0.0, 0.1]]
+        assert np.abs(agent.act(tilted, block_goal(6)) - tilted[3:]).max() > 1e-3
+        agent.save(tmp_path / "a.pt")
+        loaded = SPMTPILCO.load(tmp_path / "a.pt", env, progress=False)
+        assert type(loaded.policy).__name__ == "FeedbackPolicy" and loaded.config == agent.config
+        x = np.r_[0.2, -0.02, 0.1, 0.2, -0.1, -0.3, 0.4]
+        np.testing.assert_array_equal(agent.act(x, block_goal(4)), loaded.act(x, block_goal(4)))
+    finally:
+        env.close()
