@@ -6,7 +6,7 @@ hydra:
     subdir: ${hydra:runtime.choices.experiment}${spmt_rl_tag:${hydra.job.override_dirname}}-seed${seed}
   launcher:
     _target_: hydra_plugins.hydra_joblib_launcher.joblib_launcher.JoblibLauncher
-    n_jobs: 1
+    n_jobs: 2
     backend: null
     prefer: processes
     require: null
@@ -122,11 +122,11 @@ hydra:
   overrides:
     hydra:
     - hydra.sweep.dir=runs/sweep-robust
-    - hydra.launcher.n_jobs=1
+    - hydra.launcher.n_jobs=2
     - hydra.mode=MULTIRUN
     task:
     - experiment=cartpole-exp1
-    - seed=3,5,6,7,8,9
+    - seed=6,7,8,9
     - experiment.agent.beam_size=3
     - experiment.agent.beam_trials=8
   job:

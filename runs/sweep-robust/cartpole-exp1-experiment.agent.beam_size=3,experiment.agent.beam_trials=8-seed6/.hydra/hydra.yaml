@@ -6,7 +6,7 @@ hydra:
     subdir: ${hydra:runtime.choices.experiment}${spmt_rl_tag:${hydra.job.override_dirname}}-seed${seed}
   launcher:
     _target_: hydra_plugins.hydra_joblib_launcher.joblib_launcher.JoblibLauncher
-    n_jobs: 1
+    n_jobs: 2
     backend: null
     prefer: processes
     require: null
@@ -122,7 +122,7 @@ hydra:
   overrides:
     hydra:
     - hydra.sweep.dir=runs/sweep-robust
-    - hydra.launcher.n_jobs=1
+    - hydra.launcher.n_jobs=2
     - hydra.mode=MULTIRUN
     task:
     - experiment=cartpole-exp1
@@ -133,8 +133,8 @@ hydra:
     name: sweep
     chdir: false
     override_dirname: experiment.agent.beam_size=3,experiment.agent.beam_trials=8
-    id: sweep_2
-    num: 2
+    id: sweep_0
+    num: 0
     config_name: spmt_rl_sweep
     env_set: {}
     env_copy: []

@@ -1,0 +1,4 @@
+- experiment=cartpole-exp1
+- seed=7
+- experiment.agent.beam_size=3
+- experiment.agent.beam_trials=8
