@@ -125,8 +125,8 @@ hydra:
     - hydra.launcher.n_jobs=1
     - hydra.mode=MULTIRUN
     task:
-    - experiment=arm-tower-feedback-block2,arm-tower-feedback-block3,arm-tower-feedback-block4,arm-tower-feedback-block5,arm-tower-feedback-block6
-    - seed=range(5)
+    - experiment=arm-tower-feedback
+    - seed=range(5,10)
     - experiment.agent.approach_steps=3
   job:
     name: sweep
@@ -164,7 +164,7 @@ hydra:
       provider: schema
     output_dir: ???
     choices:
-      experiment: cartpole-exp1
+      experiment: arm-tower-feedback
       hydra/env: default
       hydra/callbacks: null
       hydra/job_logging: default
@@ -176,16 +176,37 @@ hydra:
       hydra/output: default
   verbose: false
 experiment:
-  env_id: SPMTCartPole-v0
+  env_id: SPMTLynxArm-v0
   agent:
     training_targets:
-    - - -1.0
-    - - -0.5
-    - - 0.0
-    - - 0.5
-    - - 1.0
+    - - 0.15
+      - -0.06
+      - 0.0645
+    - - 0.15
+      - -0.06
+      - 0.1505
+    - - 0.15
+      - -0.06
+      - 0.19349999999999998
     target_cov:
-    - - 0.010000000000000002
+    - - 0.00046224999999999993
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+    - - 0.0
+      - 0.00046224999999999993
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+    - - 0.0
+      - 0.0
+      - 0.00046224999999999993
+      - 0.0
       - 0.0
       - 0.0
       - 0.0
@@ -193,7 +214,6 @@ experiment:
       - 0.0
       - 0.0
       - 0.0
-    - - 0.0
       - 0.0
       - 0.0
       - 0.0
@@ -201,39 +221,63 @@ experiment:
       - 0.0
       - 0.0
       - 0.0
-    policy: rbf
+      - 0.0
+      - 0.0
+      - 0.0
+    - - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+    - - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+    policy: feedback
     squash: sin
-    policy_increment: null
+    policy_increment: 1.0
     num_basis: 100
     horizon: null
     seed: 0
     policy_iters: 150
-    policy_stall_rtol: 0.0001
+    policy_stall_rtol: null
     policy_stall_iters: 10
-    policy_restarts: 1
+    policy_restarts: 0
     restart_noise: 0.1
-    restart_trials: 4
+    restart_trials: null
     beam_size: 1
     beam_trials: 0
     gp_iters: 100
     target_selection: utility
     target_curriculum: 0
     target_proposal: null
-    approach_offset: null
+    approach_offset:
+    - 0.0
+    - 0.0
+    - 0.03
     approach_steps: 3
     proposal_candidates: 13
     max_training_targets: 8
     sparse_threshold: 300
     num_inducing: 300
-    random_rollouts: 1
+    random_rollouts: 5
     search_workers: 1
     threads: 1
-    compile: true
+    compile: false
     extra: {}
-  trials: 20
+  trials: 16
   independent: false
-  env_kwargs: {}
-  description: 'Experiment 1: five targets, Xi = diag(0.1^2, 0, 0, 0), 20 trials'
+  env_kwargs:
+    release_height: 0.008
+    observe_command: true
+    level_weight: 0.043
+  description: 'tower building: arm-tower with the feedback policy, an integral controller
+    on the cost''s residual that rests exactly at every target'
   covered: 1.2
 seed: 0
 rollouts: null

@@ -1,0 +1,3 @@
+- experiment=arm-tower-feedback
+- seed=7
+- experiment.agent.approach_steps=3

@@ -1,0 +1,3 @@
+- experiment=arm-tower-feedback
+- seed=9
+- experiment.agent.approach_steps=3
