@@ -149,6 +149,11 @@ class Policy(nn.Module):
         return _SQUASH[self.squash][1](mi, sii, self.output_scale)
 
 
+def _affine_moments_fn(A: Tensor, b: Tensor) -> Callable[[Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]:
+    """The ``(M, V, S^{-1}C)`` of ``v = A p + b`` as a function of the input's moments (the linear policies')."""
+    return lambda mean, cov: affine_moments(mean, cov, A, b, solved_cross=True, validate=False)
+
+
 class AffinePolicy(Policy):
     """``v = A p + b`` (paper section 5.2); ``A: (F, P)``, ``b: (F,)``, both initialised to ``init_scale * N(0, 1)``."""
 
@@ -163,8 +168,7 @@ class AffinePolicy(Policy):
         return p @ self.A.T + self.b
 
     def moments_fn(self):
-        A, b = self.A, self.b
-        return lambda mean, cov: affine_moments(mean, cov, A, b, solved_cross=True, validate=False)
+        return _affine_moments_fn(self.A, self.b)
 
 
 def check_feedback(spec: GoalEnvSpec) -> None:
@@ -237,8 +241,7 @@ class FeedbackPolicy(Policy):
         return self.residual(p) @ self.K.T
 
     def moments_fn(self):
-        A, b = self.K @ self.residual_map, self.K @ self.residual_offset
-        return lambda mean, cov: affine_moments(mean, cov, A, b, solved_cross=True, validate=False)
+        return _affine_moments_fn(self.K @ self.residual_map, self.K @ self.residual_offset)
 
 
 class RBFPolicy(Policy):

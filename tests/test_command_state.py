@@ -249,15 +249,14 @@ def test_feedback_policy_rests_exactly_at_every_target():
     the commands where the cost wants them, inside the training range and far past it, and moves elsewhere."""
     policy = feedback(scale=2.0, increment=0.5, spec=LEVEL_SPEC)
     g = torch.Generator().manual_seed(5)
+    c = [0.4 + 0.1, 0.6 - 0.3]  # LEVEL (c - offset) = 0
     with torch.no_grad():
         for tau in ([0.1, 0.2], [-0.9, 0.7], [5.0, -7.0]):
-            c = torch.tensor([0.4 + 0.1, 0.6 - 0.3], dtype=DT)  # LEVEL (c - offset) = 0
             state = torch.tensor([[*tau, *c]], dtype=DT)
-            torch.testing.assert_close(policy.act(state, torch.tensor(LEVEL_SPEC.target_state(np.array(tau)))[None]),
-                                       state[:, 2:], rtol=0, atol=1e-15)
+            goal = torch.tensor(LEVEL_SPEC.target_state(np.array(tau)))[None]
+            torch.testing.assert_close(policy.act(state, goal), state[:, 2:], rtol=0, atol=1e-15)
             moved = state + 0.05 * torch.randn(1, 4, generator=g, dtype=DT)
-            u = policy.act(moved, torch.tensor(LEVEL_SPEC.target_state(np.array(tau)))[None])
-            assert (u - moved[:, 2:]).abs().max() > 1e-3
+            assert (policy.act(moved, goal) - moved[:, 2:]).abs().max() > 1e-3
 
 
 def test_feedback_policy_moments_are_its_affine_map():
