@@ -126,7 +126,7 @@ hydra:
     - hydra.mode=MULTIRUN
     task:
     - experiment=cartpole-exp1
-    - seed=6,7,8,9
+    - seed=7,8,9
     - experiment.agent.beam_size=3
     - experiment.agent.beam_trials=8
   job:

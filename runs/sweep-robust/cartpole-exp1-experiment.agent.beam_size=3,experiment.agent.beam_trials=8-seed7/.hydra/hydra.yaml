@@ -133,8 +133,8 @@ hydra:
     name: sweep
     chdir: false
     override_dirname: experiment.agent.beam_size=3,experiment.agent.beam_trials=8
-    id: sweep_1
-    num: 1
+    id: sweep_0
+    num: 0
     config_name: spmt_rl_sweep
     env_set: {}
     env_copy: []
