@@ -1,0 +1,4 @@
+- experiment=cartpole-exp1
+- seed=9
+- experiment.agent.beam_size=3
+- experiment.agent.beam_trials=8
