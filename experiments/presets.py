@@ -67,7 +67,11 @@ _CARTPOLE_SEARCH = dict(policy_iters=150, policy_restarts=1)
 # have lost is unchanged bit for bit; single-target controllers keep them, theirs won as late as trial 8),
 # and a search ends once it improved its objective by less than 1e-4 (relative) over 10 iterations (past
 # the first trials the warm-started search gains 0.05-0.2 % in all its 150 iterations). See docs/history.md.
-_FIVE_TARGET_SEARCH = dict(_CARTPOLE_SEARCH, restart_trials=4, policy_stall_rtol=1e-4)
+# And a beam of three policies through the first eight policy trials, the best acting: which swing-up a
+# five-target run settles in is decided in its first trials, and a single search settled in a split or slow
+# optimum on 3 of 5 seeds of Exp. 1, the beam on 1 of the 9 seeds run so far, at the edge of the range. It
+# costs about 1.6x the training time (docs/results/cartpole.md, docs/history.md).
+_FIVE_TARGET_SEARCH = dict(_CARTPOLE_SEARCH, restart_trials=4, policy_stall_rtol=1e-4, beam_size=3, beam_trials=8)
 # The search's propagation steps through torch.compile: 0.45-0.85x the time per evaluation, after a
 # compilation per process of 50-95 s (15-35 s from inductor's cache) (docs/results/benchmarks.md).
 _COMPILED = dict(compile=True)

@@ -42,6 +42,8 @@ _SETTINGS_OF_THE_PRESET = ("training_targets", "target_cov", "seed", "horizon", 
 
 def _differs(a, b) -> bool:
     """Whether two settings differ: numbers and nested lists of numbers by value (to 1e-12), others by ``==``."""
+    if a is None or b is None:
+        return (a is None) != (b is None)
     try:
         x, y = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     except (TypeError, ValueError):
@@ -68,6 +70,13 @@ def _group_key(row: dict[str, Any]) -> str:
     else:
         base = {f.name: f.default for f in fields(AgentConfig) if f.default is not MISSING}
     off = {k: v for k, v in config.items() if k not in _SETTINGS_OF_THE_PRESET and base.get(k, None) != v}
+    # A setting a run does not record did not exist when it ran, so the run had the agent's default for it
+    # (a new setting's default is the behaviour before it); that differs from a preset that now sets it.
+    if config:
+        for f in fields(AgentConfig):
+            if f.name not in config and f.name not in _SETTINGS_OF_THE_PRESET and f.default is not MISSING \
+                    and f.name in base and _differs(base[f.name], f.default):
+                off[f.name] = f.default
     for k in ("policy", "target_cov"):
         if k in config and k in base and base[k] is not None and _differs(config[k], base[k]):
             off[k] = config[k]

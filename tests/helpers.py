@@ -1,12 +1,15 @@
 """Constants and plain functions shared by several test modules (the fixtures are in conftest.py)."""
 
+from dataclasses import asdict
 from types import SimpleNamespace
 
 import numpy as np
 import torch
 
+from spmt_rl.agents.spmt_pilco import AgentConfig
 from spmt_rl.envs import lynx_kinematics as kin
 from spmt_rl.envs.cartpole import SPMTCartPoleEnv
+from spmt_rl.experiments.presets import PRESETS
 
 DT = torch.float64
 #: the cart-pole's goal spec and the target covariance ``Xi = diag(0.01, 0, 0, 0)`` of the agent tests
@@ -95,8 +98,13 @@ class FakeAgent:
 def results_row(preset, seed, covered, curve, **config):
     """A run's ``results.json`` as the report reads it, at five test targets ``-1.5, -1, 0, 1, 1.5``."""
     tt = [-1.5, -1.0, 0.0, 1.0, 1.5]
+    # every setting recorded, as results.json does: the preset's (not a preset: the agent's defaults), 150
+    # L-BFGS iterations, then ``config``
+    base = PRESETS[preset].agent if preset in PRESETS else AgentConfig([[0.0]])
+    recorded = {k: v for k, v in asdict(base).items() if k not in ("seed", "training_targets", "extra")}
+    recorded["policy_iters"] = 150
     return {
-        "name": f"{preset}-seed{seed}", "preset": preset, "seed": seed, "config": {"policy_iters": 150, **config},
+        "name": f"{preset}-seed{seed}", "preset": preset, "seed": seed, "config": {**recorded, **config},
         "expected_at_-0.5": 0.2 + seed, "incurred_at_-0.5": 0.1 * seed, "mean_cost_covered": covered,
         "mean_cost_between": covered + 0.01, "max_cost_covered": max(curve[1:4]),
         "generalisation": {"targets": tt, "mean_cost_per_step": curve},

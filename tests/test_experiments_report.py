@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from helpers import results_row
 
+from spmt_rl.experiments.presets import PRESETS
 from spmt_rl.experiments.report import PAPER, aggregate_seeds, report_table
 
 
@@ -71,6 +72,19 @@ def test_aggregate_seeds_rejects_a_run_given_twice_and_tolerates_missing_numbers
     (g,) = aggregate_seeds([a, b])
     assert g["mean_cost_between_mean"] is None and "seed_mean_curve" not in g
     assert g["mean_cost_covered_mean"] == pytest.approx(0.3)
+
+
+def test_a_run_recorded_before_a_setting_existed_had_its_default():
+    """A run whose ``config`` lacks a setting ran before the setting existed, with the agent's default: a
+    preset that now sets it otherwise makes that run another experiment."""
+    curve = [0.9, 0.3, 0.3, 0.3, 0.9]
+    old = results_row("cartpole-exp1", 0, 0.3, curve)
+    for k in ("beam_size", "beam_trials", "target_curriculum"):
+        del old["config"][k]
+    new = results_row("cartpole-exp1", 0, 0.3, curve)
+    assert PRESETS["cartpole-exp1"].agent.beam_size > 1  # the preset sets a beam; its default is none
+    groups = [g["group"] for g in aggregate_seeds([new, old])]
+    assert groups == ["cartpole-exp1", "cartpole-exp1 beam_size=1 beam_trials=0"]
 
 
 def test_runs_with_another_policy_xi_or_targets_are_other_experiments():

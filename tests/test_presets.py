@@ -21,7 +21,7 @@ def test_cartpole_presets_are_the_papers_experiments_with_one_search_setting():
         assert sorted(p.agent.training_targets) == [[-1.0], [-0.5], [0.0], [0.5], [1.0]]
         # only Xi differs, and the restarts and the stall test (a single target keeps restarts in every trial
         # and runs every search to its cap)
-        loose = dict(target_cov=None, restart_trials=None, policy_stall_rtol=None)
+        loose = dict(target_cov=None, restart_trials=None, policy_stall_rtol=None, beam_size=1, beam_trials=0)
         assert replace(p.agent, **loose) == replace(e1.agent, **loose)
         assert p.env_kwargs == {}
     np.testing.assert_array_equal(e1.agent.target_cov, np.diag([0.1**2, 0.0, 0.0, 0.0]))
@@ -30,13 +30,14 @@ def test_cartpole_presets_are_the_papers_experiments_with_one_search_setting():
     assert (e1.trials, e2.trials, e3.trials) == (20, 20, 10)
     assert not e1.independent and not e2.independent and e3.independent
     # the search setting: 150 L-BFGS iterations and one restart (five targets: in the first four policy
-    # trials only), each search shared by two one-thread processes, its steps compiled; everything else the
-    # agent's defaults
+    # trials only, and a beam of three policies in the first eight), each search shared by two one-thread
+    # processes, its steps compiled; everything else the agent's defaults
     assert e1.agent == AgentConfig(e1.agent.training_targets, e1.agent.target_cov, policy_iters=150,
-                                   policy_restarts=1, restart_trials=4, policy_stall_rtol=1e-4, search_workers=2,
-                                   threads=1, compile=True)  # fmt: skip
+                                   policy_restarts=1, restart_trials=4, policy_stall_rtol=1e-4, beam_size=3,
+                                   beam_trials=8, search_workers=2, threads=1, compile=True)  # fmt: skip
     assert all(PRESETS[k].agent.compile for k in ("cartpole-single", "cartpole-exp2", "cartpole-exp3"))
     assert e3.agent.policy_restarts == 1 and e3.agent.restart_trials is None and e3.agent.policy_stall_rtol is None
+    assert e3.agent.beam_size == 1 and (e2.agent.beam_size, e2.agent.beam_trials) == (3, 8)
     # the horizon is the env's time limit, 40 steps = 4 s, as in the paper
     assert SPMTPILCO.from_config(make_env(e1.env_id), e1.agent, progress=False).config.horizon == 40
 
