@@ -30,7 +30,7 @@ def test_the_grid_keeps_only_targets_the_env_admits():
 def proposing(small_agent, tmp_path_factory):
     run = tmp_path_factory.mktemp("proposal")
     agent = small_agent(run, training_targets=[0.0], target_proposal="worst_predicted", proposal_candidates=5,
-                        max_training_targets=3)
+                        max_training_targets=3, proposal_margin=0.0)
     return agent.learn(n_trials=4), run
 
 
@@ -52,8 +52,36 @@ def test_a_proposal_adds_the_worst_candidate_off_the_training_targets(proposing)
             n += 1
         else:
             assert n == 3 or sums[worst] <= train_worst
+        assert n > 1  # the tiny model's first policy fails off its target: something was proposed
         assert h["num_training_targets"] == n and len(h["predicted_cost_sums"]) == n
     assert agent.training_targets.shape == (n, 1) and agent.config.training_targets[0] == [0.0]
+
+
+def _excess_per_step(agent, h):
+    """How much the worst off-target candidate's predicted cost per step exceeded the worst training
+    target's in trial record ``h`` (the targets before that trial's proposal)."""
+    n = h["num_training_targets"] - (h["proposed_target"] is not None)
+    cand, sums = np.array(h["proposal_candidates"])[:, 0], np.array(h["proposal_cost_sums"])
+    off = np.abs(cand[:, None] - agent.training_targets[:n, 0][None]).min(1) >= 0.375
+    return (sums[off].max() - max(h["predicted_cost_sums"][:n])) / agent.config.horizon
+
+
+@pytest.mark.parametrize("scale", [0.5, 1.5])
+def test_a_candidate_within_the_margin_is_not_added(proposing, small_agent, scale):
+    """The run without a margin again, with a margin of half (one and a half times) the excess per step of
+    its first proposal: up to that trial the two runs are the same, and there the target is (is not) added."""
+    free, _ = proposing
+    k = next(i for i, h in enumerate(free.history) if h.get("proposed_target") is not None)
+    excess = _excess_per_step(free, free.history[k])
+    assert excess > 0
+    agent = small_agent(training_targets=[0.0], target_proposal="worst_predicted", proposal_candidates=5,
+                        max_training_targets=3, proposal_margin=scale * excess).learn(n_trials=k + 1)
+    h, h0 = agent.history[k], free.history[k]
+    np.testing.assert_array_equal(h["proposal_cost_sums"], h0["proposal_cost_sums"])
+    if scale < 1:
+        assert h["proposed_target"] == h0["proposed_target"] and agent.training_targets.shape == (2, 1)
+    else:
+        assert h["proposed_target"] is None and agent.training_targets.shape == (1, 1)
 
 
 def test_a_proposal_predicts_the_candidates_with_the_trials_model(proposing):
@@ -78,7 +106,7 @@ def test_a_proposal_logs_its_figure_and_scalars(proposing):
 
 def test_a_run_whose_targets_grew_resumes_exactly(small_agent, tmp_path):
     kw = dict(training_targets=[0.0], target_proposal="worst_predicted", proposal_candidates=5,
-              max_training_targets=3)
+              max_training_targets=3, proposal_margin=0.0)
     whole = small_agent(tmp_path / "whole", **kw).learn(n_trials=4)
     part = small_agent(tmp_path / "part", **kw).learn(n_trials=3)
     env = gym.make("SPMTCartPole-v0")
