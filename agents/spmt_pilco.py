@@ -93,9 +93,10 @@ class AgentConfig:
         target_proposal: ``None`` (the training targets stay as given) or ``"worst_predicted"``: after
             each policy search the agent predicts, with its model, the expected cost sum of the current
             policy at candidate targets spread over the env's whole target range (Eq. 13 per target),
-            and adds the worst candidate to the training targets if its predicted cost per step exceeds
-            that of every training target by more than ``proposal_margin``, until there are
-            ``max_training_targets`` (:meth:`SPMTPILCO.propose_target`). The new
+            and, once every training target is predicted at most ``proposal_start_cost`` per step, adds the
+            worst candidate to the training targets if its predicted cost per step exceeds that of every
+            training target by more than ``proposal_margin``, until there are ``max_training_targets``
+            (:meth:`SPMTPILCO.propose_target`). The new
             target can take that trial's rollout, and every later search includes it; the trial budget
             stays the same.
         target_curriculum: 0 (off), or the policy trial (counted from 0) from which every training target
@@ -115,10 +116,11 @@ class AgentConfig:
         proposal_candidates: candidate targets per target coordinate (a grid over the target range, the
             points the env admits; ``proposal_candidates ** T`` predictions per trial).
         max_training_targets: the most training targets ``target_proposal`` may grow the list to.
-        proposal_margin: how much worse, in predicted cost per step (the cost sum over the horizon), the
-            worst candidate must be than the worst training target to be added. While the policy still fails
-            everywhere the predictions are flat, and without a margin their noise decides where the targets
-            go.
+        proposal_start_cost: the predicted cost per step (the cost sum over the horizon) that every
+            training target must be at or below before a target is proposed: the range is extended once the
+            policy has learned its present targets, not while it still fails at them.
+        proposal_margin: how much worse, in predicted cost per step, the worst candidate must be than the
+            worst training target to be added.
         sparse_threshold, num_inducing: when and how the GP goes sparse.
         random_rollouts: rollouts with uniformly random actions before the first policy search.
         search_workers: processes that share each policy search's objective, the training targets cut
@@ -160,6 +162,7 @@ class AgentConfig:
     approach_steps: int = 0
     proposal_candidates: int = 13
     max_training_targets: int = 8
+    proposal_start_cost: float = 0.3
     proposal_margin: float = 0.05
     sparse_threshold: int = 300
     num_inducing: int = 300
@@ -239,10 +242,11 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
         if len(targets) > cfg.max_training_targets:
             raise ValueError(f"max_training_targets ({cfg.max_training_targets}) is below the "
                              f"{len(targets)} training targets given")
-        margin = cfg.proposal_margin
-        if isinstance(margin, bool) or not isinstance(margin, int | float | np.floating | np.integer) \
-                or not np.isfinite(margin) or margin < 0:
-            raise ValueError(f"proposal_margin must be a finite number >= 0 (cost per step), got {margin!r}")
+        for name in ("proposal_start_cost", "proposal_margin"):
+            v = getattr(cfg, name)
+            if isinstance(v, bool) or not isinstance(v, int | float | np.floating | np.integer) \
+                    or not np.isfinite(v) or v < 0:
+                raise ValueError(f"{name} must be a finite number >= 0 (cost per step), got {v!r}")
         if len(proposal_grid(spec, cfg.proposal_candidates)) == 0:
             raise ValueError(f"target_proposal: none of the {cfg.proposal_candidates}-point grid's targets over "
                              f"[{spec.target_low.tolist()}, {spec.target_high.tolist()}] is admissible in this env")
@@ -695,9 +699,10 @@ class SPMTPILCO:
     def propose_target(self, train_cost_sums: np.ndarray) -> dict[str, Any]:
         """Active target proposal (``target_proposal="worst_predicted"``): score the candidate targets
         (:func:`proposal_grid`) by the current policy's predicted expected cost sum under the current
-        model, and add the worst one to the training targets if its predicted cost per step exceeds the worst
-        training target's by more than ``proposal_margin``, it lies off the training targets (by at least half
-        a grid step in some coordinate) and there is room (``max_training_targets``).
+        model, and add the worst one to the training targets if every training target is predicted at most
+        ``proposal_start_cost`` per step, the candidate's predicted cost per step exceeds the worst training
+        target's by more than ``proposal_margin``, it lies off the training targets (by at least half a grid
+        step in some coordinate) and there is room (``max_training_targets``).
 
         Args:
             train_cost_sums: `(n,)` predicted cost sums at the training targets.
@@ -716,10 +721,12 @@ class SPMTPILCO:
         off = (gap.max(-1) >= 0.5).all(-1)  # (m,)
         out: dict[str, Any] = {"proposal_candidates": candidates, "proposal_cost_sums": sums,
                                "proposed_target": None, "proposal_prediction": pred}
-        if not off.any() or len(self.training_targets) >= cfg.max_training_targets:
+        worst_train = np.max(train_cost_sums) / cfg.horizon
+        if not off.any() or len(self.training_targets) >= cfg.max_training_targets \
+                or worst_train > cfg.proposal_start_cost:
             return out
         j = int(np.flatnonzero(off)[np.argmax(sums[off])])
-        if (sums[j] - np.max(train_cost_sums)) / cfg.horizon > cfg.proposal_margin:
+        if sums[j] / cfg.horizon - worst_train > cfg.proposal_margin:
             targets = [*self.config.training_targets, candidates[j].tolist()]
             self.config = replace(self.config, training_targets=targets)
             out["proposed_target"] = candidates[j]

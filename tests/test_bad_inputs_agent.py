@@ -59,6 +59,8 @@ CONFIG_CASES = [
     (dict(target_proposal="worst_predicted", proposal_margin=-0.1), ValueError, "proposal_margin"),
     (dict(target_proposal="worst_predicted", proposal_margin=float("inf")), ValueError, "proposal_margin"),
     (dict(target_proposal="worst_predicted", proposal_margin="0.05"), ValueError, "proposal_margin"),
+    (dict(target_proposal="worst_predicted", proposal_start_cost=-1.0), ValueError, "proposal_start_cost"),
+    (dict(target_proposal="worst_predicted", proposal_start_cost=float("nan")), ValueError, "proposal_start_cost"),
     (dict(policy_restarts=-1), ValueError, "policy_restarts"),
     (dict(restart_noise=-0.1), ValueError, "restart_noise"),
     (dict(restart_noise=float("nan")), ValueError, "restart_noise"),
