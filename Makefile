@@ -46,7 +46,7 @@ train: install
 # seed). Started again, it redoes nothing that finished. Runs in
 # $(SWEEP_DIR)/<experiment>-seed<S>; `make report` pools them by configuration.
 SEEDS ?= range(10)
-SWEEP_DIR ?= runs/sweep-paper
+SWEEP_DIR ?= runs/sweep-ten
 experiments: install
 	$(VENV)/bin/spmt-rl sweep -m 'seed=$(SEEDS)' experiment=cartpole-exp1,cartpole-exp2,cartpole-exp3 \
 		hydra.sweep.dir=$(SWEEP_DIR)

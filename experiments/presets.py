@@ -69,8 +69,9 @@ _CARTPOLE_SEARCH = dict(policy_iters=150, policy_restarts=1)
 # the first trials the warm-started search gains 0.05-0.2 % in all its 150 iterations). See docs/history.md.
 # And a beam of three policies through the first eight policy trials, the best acting: which swing-up a
 # five-target run settles in is decided in its first trials, and a single search settled in a split or slow
-# optimum on 3 of 5 seeds of Exp. 1, the beam on 1 of the 9 seeds run so far, at the edge of the range. It
-# costs about 1.6x the training time (docs/results/cartpole.md, docs/history.md).
+# optimum on 3 of 5 seeds of Exp. 1, the beam on 1 of 10, at the edge of the range. Each of those trials
+# runs three searches: 38-85 min of training per seed against 16-39 without, two runs sharing two cores
+# (docs/results/cartpole.md, docs/history.md).
 _FIVE_TARGET_SEARCH = dict(_CARTPOLE_SEARCH, restart_trials=4, policy_stall_rtol=1e-4, beam_size=3, beam_trials=8)
 # The search's propagation steps through torch.compile: 0.45-0.85x the time per evaluation, after a
 # compilation per process of 50-95 s (15-35 s from inductor's cache) (docs/results/benchmarks.md).
