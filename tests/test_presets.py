@@ -14,13 +14,14 @@ from spmt_rl.experiments.presets import PRESETS, TEST_BLOCKS, TOWER_XY, TRAIN_BL
 def test_cartpole_presets_are_the_papers_experiments_with_one_search_setting():
     """Experiments 1-3 (paper section 5.1): the same five targets and budgets as the paper, Xi only in
     Experiment 1, and one policy-search setting for all three, so that their comparison is fair (the
-    single-target controllers keep their restarts in every trial, where those still win)."""
+    single-target controllers keep their restarts in every trial, where those still win, and have no beam:
+    their search has no split optimum to leave)."""
     e1, e2, e3 = (PRESETS[f"cartpole-exp{k}"] for k in (1, 2, 3))
     for p in (e1, e2, e3):
         assert p.env_id == "SPMTCartPole-v0" and p.agent.policy == "rbf" and p.agent.horizon is None
         assert sorted(p.agent.training_targets) == [[-1.0], [-0.5], [0.0], [0.5], [1.0]]
-        # only Xi differs, and the restarts and the stall test (a single target keeps restarts in every trial
-        # and runs every search to its cap)
+        # only Xi differs, and the restarts, the stall test and the beam (a single target keeps restarts in
+        # every trial, runs every search to its cap and has no beam)
         loose = dict(target_cov=None, restart_trials=None, policy_stall_rtol=None, beam_size=1, beam_trials=0)
         assert replace(p.agent, **loose) == replace(e1.agent, **loose)
         assert p.env_kwargs == {}
