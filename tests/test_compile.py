@@ -91,9 +91,9 @@ def test_compiled_propagation_equals_eager(ext, cartpole_gp, cartpole_gp_small):
         policy = _affine(k)
         ref, gref = _run(Propagator(SPEC, policy, gp.factors(), XI, H), policy)
         got, ggot = _run(Propagator(SPEC, policy, gp.factors(), XI, H, compile=True), policy)
-        torch.testing.assert_close(got.means, ref.means, rtol=1e-6, atol=1e-7)
+        torch.testing.assert_close(got.means, ref.means, rtol=1e-4, atol=1e-5)
         torch.testing.assert_close(got.covs, ref.covs, rtol=1e-4, atol=1e-5)
-        torch.testing.assert_close(got.cost_means, ref.cost_means, rtol=1e-6, atol=1e-7)
+        torch.testing.assert_close(got.cost_means, ref.cost_means, rtol=1e-4, atol=1e-5)
         for a, b in zip(ggot, gref, strict=True):
             torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
     # two graphs (the first step has no cost) for both models and both policies
@@ -107,12 +107,14 @@ def test_a_single_target_compiles_to_the_eager_gradient(ext, cartpole_gp, policy
     With one target the compiled backward used to save several views of one buffer (the contraction's
     products), reuse that memory for its outputs and write gradients over each other: an RBF policy's
     gradient was off by a third of its norm. The propagator compiles with ``recompute_views``, so only
-    whole tensors are saved."""
+    whole tensors are saved. Tolerances as in ``test_propagation_batched_equals_looped``: the
+    model-uncertainty term's cancellation turns the compiled kernels' other rounding into differences of
+    about 1e-6 in the means (1.2e-6 measured on an AVX2 CPU), against errors of order one that this guards."""
     policy = _affine(0) if policy_kind == "affine" else helpers.rbf_policy(num_basis=20, seed=0)
     ref, gref = _run(Propagator(SPEC, policy, cartpole_gp.factors(), XI, 4), policy, taus=(0.3,))
     got, ggot = _run(Propagator(SPEC, policy, cartpole_gp.factors(), XI, 4, compile=True), policy, taus=(0.3,))
-    torch.testing.assert_close(got.means, ref.means, rtol=1e-6, atol=1e-7)
-    torch.testing.assert_close(got.cost_means, ref.cost_means, rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(got.means, ref.means, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(got.cost_means, ref.cost_means, rtol=1e-4, atol=1e-5)
     for a, b in zip(ggot, gref, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
 
