@@ -26,13 +26,22 @@ def test_the_grid_keeps_only_targets_the_env_admits():
     env.close()
 
 
+#: one target and room for two more, on a five-point grid
+_PROPOSING = dict(training_targets=[0.0], target_proposal="worst_predicted", proposal_candidates=5,
+                  max_training_targets=3)
+#: no margin and no start condition: every candidate worse than the training targets is added
+_FREE = dict(_PROPOSING, proposal_margin=0.0, proposal_start_cost=1.0)
+
+
 @pytest.fixture(scope="module")
 def proposing(small_agent, tmp_path_factory):
     run = tmp_path_factory.mktemp("proposal")
-    agent = small_agent(run, training_targets=[0.0], target_proposal="worst_predicted", proposal_candidates=5,
-                        max_training_targets=3, proposal_margin=0.0,
-                        proposal_start_cost=1.0)
-    return agent.learn(n_trials=4), run
+    return small_agent(run, **_FREE).learn(n_trials=4), run
+
+
+def _first_proposal(agent) -> int:
+    """The index in ``agent.history`` of the first trial that added a target."""
+    return next(i for i, h in enumerate(agent.history) if h.get("proposed_target") is not None)
 
 
 def test_a_proposal_adds_the_worst_candidate_off_the_training_targets(proposing):
@@ -72,12 +81,10 @@ def test_a_candidate_within_the_margin_is_not_added(proposing, small_agent, scal
     """The run without a margin again, with a margin of half (one and a half times) the excess per step of
     its first proposal: up to that trial the two runs are the same, and there the target is (is not) added."""
     free, _ = proposing
-    k = next(i for i, h in enumerate(free.history) if h.get("proposed_target") is not None)
+    k = _first_proposal(free)
     excess = _excess_per_step(free, free.history[k])
     assert excess > 0
-    agent = small_agent(training_targets=[0.0], target_proposal="worst_predicted", proposal_candidates=5,
-                        max_training_targets=3, proposal_margin=scale * excess,
-                        proposal_start_cost=1.0).learn(n_trials=k + 1)
+    agent = small_agent(**dict(_FREE, proposal_margin=scale * excess)).learn(n_trials=k + 1)
     h, h0 = agent.history[k], free.history[k]
     np.testing.assert_array_equal(h["proposal_cost_sums"], h0["proposal_cost_sums"])
     if scale < 1:
@@ -90,12 +97,10 @@ def test_no_target_is_proposed_until_the_training_targets_are_learned(proposing,
     """The run without a margin again, with ``proposal_start_cost`` just below its worst training target's
     predicted cost per step at its first proposal: there the target is not added, the scores still recorded."""
     free, _ = proposing
-    k = next(i for i, h in enumerate(free.history) if h.get("proposed_target") is not None)
+    k = _first_proposal(free)
     h0 = free.history[k]
     worst_train = max(h0["predicted_cost_sums"][: h0["num_training_targets"] - 1]) / free.config.horizon
-    agent = small_agent(training_targets=[0.0], target_proposal="worst_predicted", proposal_candidates=5,
-                        max_training_targets=3, proposal_margin=0.0,
-                        proposal_start_cost=0.99 * worst_train).learn(n_trials=k + 1)
+    agent = small_agent(**dict(_FREE, proposal_start_cost=0.99 * worst_train)).learn(n_trials=k + 1)
     h = agent.history[k]
     np.testing.assert_array_equal(h["proposal_cost_sums"], h0["proposal_cost_sums"])
     assert h["proposed_target"] is None and agent.training_targets.shape == (1, 1)
@@ -122,9 +127,7 @@ def test_a_proposal_logs_its_figure_and_scalars(proposing):
 
 
 def test_a_run_whose_targets_grew_resumes_exactly(small_agent, tmp_path):
-    kw = dict(training_targets=[0.0], target_proposal="worst_predicted", proposal_candidates=5,
-              max_training_targets=3, proposal_margin=0.0,
-                        proposal_start_cost=1.0)
+    kw = _FREE
     whole = small_agent(tmp_path / "whole", **kw).learn(n_trials=4)
     part = small_agent(tmp_path / "part", **kw).learn(n_trials=3)
     env = gym.make("SPMTCartPole-v0")
