@@ -33,6 +33,12 @@ def se95(x, axis: int = 0) -> np.ndarray:
     return 1.96 * x.std(axis, ddof=1) / np.sqrt(n)
 
 
+def recorded_config(config) -> dict[str, Any]:
+    """The agent settings a ``results.json`` records: all of ``config`` but the seed and the training
+    targets (recorded on their own) and the free-form ``extra`` notes."""
+    return {k: v for k, v in asdict(config).items() if k not in ("seed", "training_targets", "extra")}
+
+
 def run_summary(run_dir: Path, agents: Sequence, preset: str | None) -> dict[str, Any]:
     """What every run's ``results.json`` starts with.
 
@@ -54,7 +60,7 @@ def run_summary(run_dir: Path, agents: Sequence, preset: str | None) -> dict[str
         "name": Path(run_dir).name,
         "preset": preset,
         "seed": seed,
-        "config": {k: v for k, v in asdict(agent.config).items() if k not in ("seed", "training_targets", "extra")},
+        "config": recorded_config(agent.config),
         "trials": sum(len(a.rollouts) for a in agents),
         "experience_s": float(sum(len(r["states"]) for a in agents for r in a.rollouts) * agent.spec.dt),
         "training_targets": np.concatenate([a.training_targets for a in agents]).tolist(),

@@ -1,6 +1,5 @@
 """Constants and plain functions shared by several test modules (the fixtures are in conftest.py)."""
 
-from dataclasses import asdict
 from types import SimpleNamespace
 
 import numpy as np
@@ -10,6 +9,7 @@ from spmt_rl.agents.spmt_pilco import AgentConfig
 from spmt_rl.envs import lynx_kinematics as kin
 from spmt_rl.envs.cartpole import SPMTCartPoleEnv
 from spmt_rl.experiments.presets import PRESETS
+from spmt_rl.experiments.results import recorded_config
 
 DT = torch.float64
 #: the cart-pole's goal spec and the target covariance ``Xi = diag(0.01, 0, 0, 0)`` of the agent tests
@@ -101,7 +101,7 @@ def results_row(preset, seed, covered, curve, **config):
     # every setting recorded, as results.json does: the preset's (not a preset: the agent's defaults), 150
     # L-BFGS iterations, then ``config``
     base = PRESETS[preset].agent if preset in PRESETS else AgentConfig([[0.0]])
-    recorded = {k: v for k, v in asdict(base).items() if k not in ("seed", "training_targets", "extra")}
+    recorded = recorded_config(base)
     recorded["policy_iters"] = 150
     return {
         "name": f"{preset}-seed{seed}", "preset": preset, "seed": seed, "config": {**recorded, **config},
