@@ -186,6 +186,23 @@ def _positive_int(name: str, value) -> int:
     return int(value)
 
 
+def _non_negative_int(name: str, value, optional: bool = False) -> int | None:
+    if optional and value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
+        raise ValueError(f"{name} must be {'None or ' if optional else ''}a non-negative integer, got {value!r}")
+    return int(value)
+
+
+def _non_negative_float(name: str, value, optional: bool = False, unit: str = "") -> float | None:
+    if optional and value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating) \
+            or not np.isfinite(value) or value < 0:
+        raise ValueError(f"{name} must be {'None or ' if optional else ''}a finite number >= 0{unit}, got {value!r}")
+    return float(value)
+
+
 def check_config(cfg: AgentConfig, env) -> AgentConfig:
     """The one validation of an agent's configuration for ``env``; returns it normalised (targets `(n, T)`
     lists, ``Xi`` an exactly symmetric `(D, D)` list, the horizon resolved).
@@ -224,9 +241,7 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
     for name in ("num_basis", "policy_iters", "policy_stall_iters", "gp_iters", "sparse_threshold", "num_inducing",
                  "random_rollouts", "search_workers", "proposal_candidates", "max_training_targets", "beam_size"):
         _positive_int(name, getattr(cfg, name))
-    if isinstance(cfg.target_curriculum, bool) or not isinstance(cfg.target_curriculum, int | np.integer) \
-            or cfg.target_curriculum < 0:
-        raise ValueError(f"target_curriculum must be a non-negative integer, got {cfg.target_curriculum!r}")
+    _non_negative_int("target_curriculum", cfg.target_curriculum)
     if isinstance(cfg.beam_trials, bool) or not isinstance(cfg.beam_trials, int | np.integer) or cfg.beam_trials < 0 \
             or (cfg.beam_size > 1) != (cfg.beam_trials > 0):
         raise ValueError("beam_size and beam_trials go together: beam_size > 1 with beam_trials >= 1, or "
@@ -243,10 +258,7 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
             raise ValueError(f"max_training_targets ({cfg.max_training_targets}) is below the "
                              f"{len(targets)} training targets given")
         for name in ("proposal_start_cost", "proposal_margin"):
-            v = getattr(cfg, name)
-            if isinstance(v, bool) or not isinstance(v, int | float | np.floating | np.integer) \
-                    or not np.isfinite(v) or v < 0:
-                raise ValueError(f"{name} must be a finite number >= 0 (cost per step), got {v!r}")
+            _non_negative_float(name, getattr(cfg, name), unit=" (cost per step)")
         if len(proposal_grid(spec, cfg.proposal_candidates)) == 0:
             raise ValueError(f"target_proposal: none of the {cfg.proposal_candidates}-point grid's targets over "
                              f"[{spec.target_low.tolist()}, {spec.target_high.tolist()}] is admissible in this env")
@@ -272,18 +284,11 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
         _positive_int("threads", cfg.threads)
     if not isinstance(cfg.compile, bool):
         raise ValueError(f"compile must be True or False, got {cfg.compile!r}")
-    rtol = cfg.policy_stall_rtol
-    if rtol is not None and (isinstance(rtol, bool) or not isinstance(rtol, int | float) or not np.isfinite(rtol)
-                             or rtol < 0):
-        raise ValueError(f"policy_stall_rtol must be None or a finite number >= 0, got {rtol!r}")
-    if cfg.restart_trials is not None and (isinstance(cfg.restart_trials, bool) or cfg.restart_trials < 0):
-        raise ValueError(f"restart_trials must be None or a non-negative integer, got {cfg.restart_trials!r}")
-    if isinstance(cfg.seed, bool) or not isinstance(cfg.seed, int | np.integer) or cfg.seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {cfg.seed!r}")
-    if isinstance(cfg.policy_restarts, bool) or cfg.policy_restarts < 0 or not np.isfinite(cfg.restart_noise) \
-            or not cfg.restart_noise >= 0:
-        raise ValueError("policy_restarts and restart_noise must be >= 0, got "
-                         f"{cfg.policy_restarts} and {cfg.restart_noise}")  # fmt: skip
+    _non_negative_float("policy_stall_rtol", cfg.policy_stall_rtol, optional=True)
+    _non_negative_int("restart_trials", cfg.restart_trials, optional=True)
+    _non_negative_int("seed", cfg.seed)
+    _non_negative_int("policy_restarts", cfg.policy_restarts)
+    _non_negative_float("restart_noise", cfg.restart_noise)
     return replace(cfg, training_targets=targets.tolist(), target_cov=xi.tolist(), horizon=horizon, seed=int(cfg.seed),
                    approach_offset=offset, approach_steps=int(cfg.approach_steps),
                    policy_increment=increment)
