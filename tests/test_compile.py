@@ -108,8 +108,9 @@ def test_a_single_target_compiles_to_the_eager_gradient(ext, cartpole_gp, policy
     products), reuse that memory for its outputs and write gradients over each other: an RBF policy's
     gradient was off by a third of its norm. The propagator compiles with ``recompute_views``, so only
     whole tensors are saved. Tolerances as in ``test_propagation_batched_equals_looped``: the
-    model-uncertainty term's cancellation turns the compiled kernels' other rounding into differences of
-    about 1e-6 in the means (1.2e-6 measured on an AVX2 CPU), against errors of order one that this guards."""
+    model-uncertainty term's cancellation (an amplification of ~3e10 with this fixture, estimated there) turns
+    the compiled kernels' other rounding into differences of about 1e-6 in the means (1.2e-6 measured on an
+    AVX2 CPU), against errors of order one that this guards."""
     policy = _affine(0) if policy_kind == "affine" else helpers.rbf_policy(num_basis=20, seed=0)
     ref, gref = _run(Propagator(SPEC, policy, cartpole_gp.factors(), XI, 4), policy, taus=(0.3,))
     got, ggot = _run(Propagator(SPEC, policy, cartpole_gp.factors(), XI, 4, compile=True), policy, taus=(0.3,))

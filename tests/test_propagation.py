@@ -74,9 +74,11 @@ def test_propagation_batched_equals_looped(cartpole_gp):
     """Targets as a batch dimension give the per-target results.
 
     Not bit-identical: the kernel blocks its GEMMs by batch size, and the model-uncertainty term
-    ``s^2 - tr(W Q)`` cancels with ``W = (K + n^2 I)^{-1}`` of condition number ~1e7 here, which turns
-    rounding-order differences into absolute differences of up to ~2e-6 in the state covariances after
-    5 steps (tolerance 1e-5 absolute, 1e-4 relative); a real error would be of order one.
+    ``s^2 - tr(W Q)`` with ``W = (K + n^2 I)^{-1}`` cancels terms of size up to ``s^4 ||W||`` (6.8e6 for
+    this fixture's first output: ``s^2`` = 40.6, ``||W||`` = 4.1e3) down to variances near the noise level
+    (2e-4). That amplifies a rounding-order difference of one ulp (1.1e-16) by ~3e10, to ~4e-6: absolute
+    differences of up to ~2e-6 are seen in the state covariances after 5 steps (tolerance 1e-5 absolute,
+    1e-4 relative); a real error would be of order one.
     """
     policy = rbf_policy()
     prop = Propagator(SPEC, policy, cartpole_gp.factors(), XI, 5)
