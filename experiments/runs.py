@@ -169,7 +169,9 @@ def train_and_evaluate(preset: str, run_dir: Path, seed: int = 0, config: Preset
 
     Returns:
         The contents of :data:`JOB_FILE`: ``status`` (``"finished"``, or ``"finished earlier"`` when the run
-        was already complete), ``trials`` and the wall time of training and of evaluation (s).
+        was already complete), ``trials`` and the wall times of this call's training and evaluation (s);
+        for a resumed run, of the training since the resume (``results.json``'s ``wall_time_s`` sums every
+        trial's).
     """
     run_dir = Path(run_dir)
     done = run_dir / JOB_FILE
