@@ -180,17 +180,14 @@ def _spec_of(env) -> GoalEnvSpec:
     return spec
 
 
-def _positive_int(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    return int(value)
-
-
-def _non_negative_int(name: str, value, optional: bool = False) -> int | None:
+def _count(name: str, value, minimum: int = 1, optional: bool = False) -> int | None:
+    """``value`` as an int, checked to be an integer (not a bool) of at least ``minimum`` (0 or 1), or None
+    where ``optional``."""
     if optional and value is None:
         return None
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
-        raise ValueError(f"{name} must be {'None or ' if optional else ''}a non-negative integer, got {value!r}")
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
+        kind = "a positive integer" if minimum == 1 else "a non-negative integer"
+        raise ValueError(f"{name} must be {'None or ' if optional else ''}{kind}, got {value!r}")
     return int(value)
 
 
@@ -226,7 +223,7 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
     horizon = cfg.horizon if cfg.horizon is not None else limit
     if horizon is None:
         raise ValueError("horizon: the env has no time limit (make it with gym.make), so pass horizon=")
-    horizon = _positive_int("horizon", horizon)
+    horizon = _count("horizon", horizon)
     if limit is not None and horizon > limit:
         raise ValueError(f"horizon {horizon} exceeds the env's time limit of {limit} steps")
     if cfg.policy not in POLICIES:
@@ -240,8 +237,8 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
         raise ValueError(f"target_selection must be one of {TARGET_STRATEGIES}, got {cfg.target_selection!r}")
     for name in ("num_basis", "policy_iters", "policy_stall_iters", "gp_iters", "sparse_threshold", "num_inducing",
                  "random_rollouts", "search_workers", "proposal_candidates", "max_training_targets", "beam_size"):
-        _positive_int(name, getattr(cfg, name))
-    _non_negative_int("target_curriculum", cfg.target_curriculum)
+        _count(name, getattr(cfg, name))
+    _count("target_curriculum", cfg.target_curriculum, minimum=0)
     if isinstance(cfg.beam_trials, bool) or not isinstance(cfg.beam_trials, int | np.integer) or cfg.beam_trials < 0 \
             or (cfg.beam_size > 1) != (cfg.beam_trials > 0):
         raise ValueError("beam_size and beam_trials go together: beam_size > 1 with beam_trials >= 1, or "
@@ -280,14 +277,13 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
             raise ValueError(f"approach_offset must be {spec.target_dim} finite real numbers {spec.target_names}, "
                              f"got {cfg.approach_offset!r}")
         offset = offset.tolist()
-    if cfg.threads is not None:
-        _positive_int("threads", cfg.threads)
+    _count("threads", cfg.threads, optional=True)
     if not isinstance(cfg.compile, bool):
         raise ValueError(f"compile must be True or False, got {cfg.compile!r}")
     _non_negative_float("policy_stall_rtol", cfg.policy_stall_rtol, optional=True)
-    _non_negative_int("restart_trials", cfg.restart_trials, optional=True)
-    _non_negative_int("seed", cfg.seed)
-    _non_negative_int("policy_restarts", cfg.policy_restarts)
+    _count("restart_trials", cfg.restart_trials, minimum=0, optional=True)
+    _count("seed", cfg.seed, minimum=0)
+    _count("policy_restarts", cfg.policy_restarts, minimum=0)
     _non_negative_float("restart_noise", cfg.restart_noise)
     return replace(cfg, training_targets=targets.tolist(), target_cov=xi.tolist(), horizon=horizon, seed=int(cfg.seed),
                    approach_offset=offset, approach_steps=int(cfg.approach_steps),
@@ -752,7 +748,7 @@ class SPMTPILCO:
         events) runs after the agent's own progress, TensorBoard and checkpoint callbacks; returning
         False after ``"model_fit"``, ``"policy_search"`` or ``"rollout"`` stops learning. Returns ``self``.
         """
-        n_trials = _positive_int("n_trials", n_trials)
+        n_trials = _count("n_trials", n_trials)
         extra = [] if callback is None else list(callback) if isinstance(callback, Sequence) else [callback]
         self._callbacks = self._default_callbacks() + extra
         self._clock = (n_trials, time.perf_counter(), time.perf_counter())  # total, start, last trial's end

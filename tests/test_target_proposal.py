@@ -127,9 +127,8 @@ def test_a_proposal_logs_its_figure_and_scalars(proposing):
 
 
 def test_a_run_whose_targets_grew_resumes_exactly(small_agent, tmp_path):
-    kw = _FREE
-    whole = small_agent(tmp_path / "whole", **kw).learn(n_trials=4)
-    part = small_agent(tmp_path / "part", **kw).learn(n_trials=3)
+    whole = small_agent(tmp_path / "whole", **_FREE).learn(n_trials=4)
+    part = small_agent(tmp_path / "part", **_FREE).learn(n_trials=3)
     env = gym.make("SPMTCartPole-v0")
     resumed = SPMTPILCO.load(tmp_path / "part" / "checkpoint.pt", env, progress=False).learn(n_trials=4)
     assert resumed.config.training_targets == whole.config.training_targets
