@@ -2,7 +2,7 @@
 
     spmt-rl train --preset cartpole-exp1 [--trials N] [--seed S] [--run-dir DIR]
     spmt-rl evaluate RUN_DIR [--rollouts N] [--generalisation]
-    spmt-rl report RUN_OR_SWEEP_DIR... [--figure PNG]
+    spmt-rl report RUN_OR_SWEEP_DIR... [--figure PNG] [--covered M]
     spmt-rl sweep [-m] [experiment=PRESET,...] [seed=...] [experiment.agent.FIELD=...] [hydra options]
 
 This module only parses arguments; the work is done by :mod:`spmt_rl.experiments.runs` and the
@@ -43,20 +43,24 @@ def _results_files(dirs: list[Path]) -> list[Path]:
     return files
 
 
-def report(run_dirs: list[Path], figure: Path | None = None) -> str:
+def report(run_dirs: list[Path], figure: Path | None = None, covered: float | None = None) -> str:
     """The table of runs' ``results.json`` beside the paper's numbers, and the runs pooled by configuration
     over their seeds; with ``figure``, also the seed-averaged cost curves of every experiment in one plot
     saved there (PNG). A directory that is not a run (a sweep's) stands for every evaluated run below it.
-    Arm runs get their own table (:func:`~spmt_rl.experiments.arm.arm_report`) and figure, the paper's Figure 6
-    over seeds (:func:`~spmt_rl.experiments.arm.pooled_arm_figure`)."""
+    With ``covered`` (m), every cart-pole run is judged over ``|tau| <= covered`` instead of its preset's range
+    (:func:`~spmt_rl.experiments.report.judged_over`). Arm runs get their own table
+    (:func:`~spmt_rl.experiments.arm.arm_report`) and figure, the paper's Figure 6 over seeds
+    (:func:`~spmt_rl.experiments.arm.pooled_arm_figure`)."""
     from .figures import comparison_figure
-    from .report import aggregate_seeds, report_table
+    from .report import aggregate_seeds, judged_over, report_table
 
     rows = [json.loads(f.read_text()) for f in _results_files(run_dirs)]
     arm = [r for r in rows if "blocks" in r]
     if arm:
         if len(arm) != len(rows):
             raise ValueError("report cart-pole and arm runs separately: these directories hold both")
+        if covered is not None:
+            raise ValueError("covered judges cart-pole runs over a range of targets; these are arm runs")
         from .arm import arm_report, pooled_arm_figure
 
         if figure is not None:
@@ -64,6 +68,8 @@ def report(run_dirs: list[Path], figure: Path | None = None) -> str:
             pooled_arm_figure(arm).savefig(figure)
             log.info("figure: %s", figure)
         return arm_report(arm)
+    if covered is not None:
+        rows = [judged_over(r, covered) for r in rows]
     if figure is not None:
         figure.parent.mkdir(parents=True, exist_ok=True)
         comparison_figure(aggregate_seeds(rows)).savefig(figure)
@@ -75,6 +81,13 @@ def _positive(text: str) -> int:
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
     return value
 
 
@@ -124,6 +137,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--figure", type=Path, default=None,
                    help="also save the experiments' seed-averaged cost curves in one plot (PNG; arm runs: the "
                         "seed-averaged distance curves per block, Figure 6)")
+    r.add_argument("--covered", type=_positive_float, default=None, metavar="M",
+                   help="judge every run over the test targets with |tau| <= M (m) instead of its preset's "
+                        "range (the paper's 1.2; cartpole-auto: 1.5), to compare experiments over one range")
     return parser
 
 
@@ -157,7 +173,7 @@ def _run(args: argparse.Namespace) -> int:
         log.info("done: %d trials, last cost sum %.3f", len(agent.history), agent.history[-1]["cost_sum"])
         log.info("logs and checkpoint in %s (tensorboard --logdir %s)", run_dir, run_dir)
     elif args.command == "report":
-        sys.stdout.write(report(args.run_dirs, args.figure) + "\n")
+        sys.stdout.write(report(args.run_dirs, args.figure, args.covered) + "\n")
     else:
         from .runs import evaluate
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from spmt_rl.agents import AgentConfig
 
-__all__ = ["CRITERIA", "PAPER", "POOLED", "aggregate_seeds", "report_table"]
+__all__ = ["CRITERIA", "PAPER", "POOLED", "aggregate_seeds", "judged_over", "report_table"]
 
 #: Expected and incurred cost per step at ``tau = -0.5`` m from the captions of Figure 4 of the paper.
 PAPER = {"exp1": (0.2399, 0.2380), "exp2": (0.2337, 0.2305), "exp3": (0.1598, 0.1419)}
@@ -92,6 +92,43 @@ def _group_key(row: dict[str, Any]) -> str:
         if _differs(run[: len(given)] if grown else run, given):
             off["training_targets"] = targets
     return name + "".join(f" {k}={v}" for k, v in sorted(off.items()))
+
+
+def judged_over(row: dict[str, Any], covered: float) -> dict[str, Any]:
+    """A run's ``results.json`` judged over ``|tau| <= covered`` instead of the range its preset judges it over.
+
+    ``covered``, ``mean_cost_covered`` and ``max_cost_covered`` are recomputed from the run's cost per step at
+    each test target (``generalisation``), as the evaluation computes them; every other number is the run's.
+    This compares experiments over one range, e.g. Exp. 1 (judged over 1.2 m) against the auto mode (1.5 m).
+
+    Args:
+        row: a ``results.json`` dict with ``generalisation`` (``targets`` `(T,)`, ``mean_cost_per_step`` `(T,)`).
+        covered: half-width of the judged range in m, > 0.
+
+    Returns:
+        A new dict; ``row`` is not changed.
+
+    Raises:
+        ValueError: the run has no per-target costs (evaluated without ``--generalisation``), or no test target
+            lies in the range.
+    """
+    from .cartpole import target_masks
+
+    if isinstance(covered, bool) or not isinstance(covered, int | float | np.integer | np.floating):
+        raise TypeError(f"covered must be a positive number (m), got {covered!r} of type {type(covered).__name__}")
+    if not 0 < covered < np.inf:
+        raise ValueError(f"covered must be a positive number (m), got {covered!r}")
+    name = row.get("name", "a run")
+    gen = row.get("generalisation")
+    if gen is None:
+        raise ValueError(f"{name} has no cost per test target to judge over |tau| <= {covered:g}: evaluate it "
+                         f"with --generalisation")
+    cost = np.asarray(gen["mean_cost_per_step"], dtype=np.float64)
+    mask, _ = target_masks(gen["targets"], [0.0], covered=covered)
+    if not mask.any():
+        raise ValueError(f"{name}: no test target lies in |tau| <= {covered:g}")
+    return {**row, "covered": covered, "mean_cost_covered": float(cost[mask].mean()),
+            "max_cost_covered": float(cost[mask].max())}
 
 
 def aggregate_seeds(rows: Sequence[dict[str, Any]], covered: float = 1.2) -> list[dict[str, Any]]:

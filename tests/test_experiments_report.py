@@ -5,7 +5,7 @@ import pytest
 from helpers import results_row
 
 from spmt_rl.experiments.presets import PRESETS
-from spmt_rl.experiments.report import PAPER, aggregate_seeds, report_table
+from spmt_rl.experiments.report import PAPER, aggregate_seeds, judged_over, report_table
 
 
 def test_paper_numbers():
@@ -121,3 +121,58 @@ def test_each_experiment_is_judged_over_its_own_range():
     assert (g_narrow["covered"], g_narrow["max_seed_mean_covered"]) == (1.2, pytest.approx(0.3))
     with pytest.raises(ValueError, match="mixes judged ranges"):
         aggregate_seeds([wide[0], {**wide[1], "covered": 1.2}])
+
+
+def test_runs_judged_over_another_range():
+    """``judged_over`` recomputes the covered numbers from the per-target costs, as the evaluation does, so
+    experiments with different judged ranges can be compared over one."""
+    curve = [0.9, 0.3, 0.2, 0.3, 0.8]  # at -1.5, -1, 0, 1, 1.5
+    narrow = results_row("cartpole-exp1", 0, 0.2667, curve)
+    wide = judged_over(narrow, 1.5)
+    assert wide["covered"] == 1.5
+    assert wide["mean_cost_covered"] == pytest.approx(0.5) and wide["max_cost_covered"] == pytest.approx(0.9)
+    assert "covered" not in narrow  # the row itself is not changed
+    assert narrow["max_cost_covered"] == pytest.approx(0.3) and wide["mean_cost_between"] == narrow["mean_cost_between"]
+    again = judged_over(wide, 1.2)
+    assert (again["mean_cost_covered"], again["max_cost_covered"]) == (pytest.approx(0.8 / 3), pytest.approx(0.3))
+    assert judged_over(narrow, 1)["max_cost_covered"] == pytest.approx(0.3)  # the edge counts (|tau| <= 1)
+    (g,) = aggregate_seeds([judged_over(results_row("cartpole-exp1", s, 0.27, curve), 1.5) for s in (0, 1)])
+    assert g["covered"] == 1.5 and g["max_seed_mean_covered"] == pytest.approx(0.9)
+    assert g["meets"] == {"every covered target <= 0.3": 0, "covered mean <= 0.3": 0}
+
+
+@pytest.mark.parametrize(("covered", "error"), [(0.0, ValueError), (-1.0, ValueError), (float("nan"), ValueError),
+                                                (float("inf"), ValueError), (True, TypeError), ("1.5", TypeError)])
+def test_judged_over_rejects_a_bad_range(covered, error):
+    with pytest.raises(error, match="covered must be a positive number"):
+        judged_over(results_row("cartpole-exp1", 0, 0.3, [0.9, 0.3, 0.2, 0.3, 0.8]), covered)
+
+
+def test_judged_over_needs_per_target_costs_inside_the_range():
+    row = results_row("cartpole-exp1", 0, 0.3, [0.9, 0.3, 0.2, 0.3, 0.8])
+    with pytest.raises(ValueError, match="no test target lies in"):
+        judged_over({**row, "generalisation": {"targets": [-1.5, 1.5], "mean_cost_per_step": [0.9, 0.8]}}, 1.2)
+    del row["generalisation"]
+    with pytest.raises(ValueError, match="evaluate it with --generalisation"):
+        judged_over(row, 1.5)
+
+
+def test_report_command_judges_every_run_over_the_range_given(tmp_path, capsys):
+    """``spmt-rl report --covered M``: both tables use the range given, for every run."""
+    import json
+
+    from spmt_rl.experiments.cli import main
+
+    curve = [0.9, 0.3, 0.2, 0.3, 0.8]
+    for s in (0, 1):
+        (tmp_path / f"seed{s}").mkdir()
+        (tmp_path / f"seed{s}" / "results.json").write_text(json.dumps(results_row("cartpole-exp1", s, 0.27, curve)))
+    assert main(["report", str(tmp_path), "--covered", "1.5"]) == 0
+    pooled = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("cartpole-exp1  "))
+    assert pooled.split()[3:6] == ["1.5", "0.5000", "[0.5000,"] and pooled.split()[-2:] == ["0/2", "0/2"]
+    assert main(["report", str(tmp_path)]) == 0  # without it, the run's own range (the default 1.2 here)
+    pooled = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("cartpole-exp1  "))
+    assert pooled.split()[3] == "1.2" and pooled.split()[-2:] == ["2/2", "2/2"]
+    for bad in ("0", "-1", "nan", "inf"):
+        with pytest.raises(SystemExit):
+            main(["report", str(tmp_path), "--covered", bad])
