@@ -1,0 +1,2 @@
+- experiment=cartpole-auto
+- seed=8
