@@ -37,6 +37,7 @@ from .results import run_summary, se95, write_results
 __all__ = [
     "TEST_TARGETS",
     "agent_policy",
+    "covered_mask",
     "evaluate_cartpole",
     "evaluate_generalisation",
     "nearest_controller_policy",
@@ -124,6 +125,11 @@ def nearest_controller_policy(agents: Sequence, use_test_target: bool = False) -
 
 
 # ----------------------------------------------------------------------------- rollouts
+def covered_mask(targets: Sequence[float] | np.ndarray, covered: float = 1.2) -> np.ndarray:
+    """Which test targets `(T,)` lie in the judged range ``[-covered, covered]`` (edges included): `(T,)` bool."""
+    return np.abs(np.asarray(targets, dtype=np.float64).reshape(-1)) <= covered + 1e-9
+
+
 def target_masks(
     targets: Sequence[float] | np.ndarray, training_targets: Sequence[float] | np.ndarray, covered: float = 1.2
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -141,7 +147,7 @@ def target_masks(
     tt = np.asarray(targets, dtype=np.float64).reshape(-1)
     taus = np.asarray(training_targets, dtype=np.float64).reshape(-1)
     inside = (tt > taus.min()) & (tt < taus.max())
-    return np.abs(tt) <= covered + 1e-9, inside & ~np.isclose(tt[:, None], taus[None]).any(1)
+    return covered_mask(tt, covered), inside & ~np.isclose(tt[:, None], taus[None]).any(1)
 
 
 def rollout_costs(

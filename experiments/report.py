@@ -112,7 +112,7 @@ def judged_over(row: dict[str, Any], covered: float) -> dict[str, Any]:
         ValueError: the run has no per-target costs (evaluated without ``--generalisation``), or no test target
             lies in the range.
     """
-    from .cartpole import target_masks
+    from .cartpole import covered_mask
 
     if isinstance(covered, bool) or not isinstance(covered, int | float | np.integer | np.floating):
         raise TypeError(f"covered must be a positive number (m), got {covered!r} of type {type(covered).__name__}")
@@ -124,7 +124,7 @@ def judged_over(row: dict[str, Any], covered: float) -> dict[str, Any]:
         raise ValueError(f"{name} has no cost per test target to judge over |tau| <= {covered:g}: evaluate it "
                          f"with --generalisation")
     cost = np.asarray(gen["mean_cost_per_step"], dtype=np.float64)
-    mask, _ = target_masks(gen["targets"], [0.0], covered=covered)
+    mask = covered_mask(gen["targets"], covered)
     if not mask.any():
         raise ValueError(f"{name}: no test target lies in |tau| <= {covered:g}")
     return {**row, "covered": covered, "mean_cost_covered": float(cost[mask].mean()),

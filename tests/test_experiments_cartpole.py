@@ -11,6 +11,7 @@ from spmt_rl.envs.cartpole import SPMTCartPoleEnv
 from spmt_rl.experiments.cartpole import (
     TEST_TARGETS,
     agent_policy,
+    covered_mask,
     evaluate_generalisation,
     nearest_controller_policy,
     rollout_costs,
@@ -49,6 +50,9 @@ def test_target_masks_cover_1p2_and_the_gaps_between_training_targets():
     np.testing.assert_allclose(TEST_TARGETS[between], gaps, atol=1e-12)
     _, single = target_masks(TEST_TARGETS, [0.0])  # one training target: nothing lies between
     assert not single.any()
+    # the judged range on its own, edges included despite the grid's rounding (1.5 is 31 steps of 0.1 from -1.5)
+    assert covered_mask(TEST_TARGETS, 1.5).all() and covered_mask(TEST_TARGETS, 1.2).tolist() == covered.tolist()
+    assert covered_mask(TEST_TARGETS, 0.05).sum() == 1
 
 
 # ----------------------------------------------------------------------------- rollouts
