@@ -40,6 +40,7 @@ __all__ = [
     "covered_mask",
     "evaluate_cartpole",
     "evaluate_generalisation",
+    "figure4_curves",
     "nearest_controller_policy",
     "rollout_costs",
     "swing_up_times",
@@ -262,6 +263,29 @@ def swing_up_times(costs: np.ndarray, threshold: float = 0.5, dt: float = DT) ->
     return np.where(below.any(-1), first * dt, np.inf)
 
 
+def figure4_curves(predicted_mean, predicted_var, incurred, dt: float) -> dict[str, Any]:
+    """The numbers behind Figure 4 at one target, as ``results.json`` keeps them (``curves_at_-0.5``).
+
+    Args:
+        predicted_mean: `(H,)` predicted expected cost after each step.
+        predicted_var: `(H,)` its variance.
+        incurred: `(R, H)` incurred costs of ``R`` rollouts.
+        dt: control period in s.
+
+    Returns:
+        ``expected_cost`` and ``expected_cost_sd`` `(H,)`, ``incurred_cost`` (the mean over the rollouts) and
+        ``incurred_cost_sd`` `(H,)` (their sd; 0 for one rollout), ``rollouts`` and ``dt``, as lists and numbers.
+    """
+    inc = np.asarray(incurred, dtype=np.float64)
+    return {
+        "expected_cost": np.asarray(predicted_mean, dtype=np.float64).reshape(-1).tolist(),
+        "expected_cost_sd": np.sqrt(np.clip(np.asarray(predicted_var, dtype=np.float64).reshape(-1), 0, None)).tolist(),
+        "incurred_cost": inc.mean(0).tolist(),
+        "incurred_cost_sd": (inc.std(0, ddof=1) if len(inc) > 1 else np.zeros(inc.shape[1])).tolist(),
+        "rollouts": len(inc), "dt": float(dt),
+    }
+
+
 # ----------------------------------------------------------------------------- a run directory
 def evaluate_cartpole(run_dir: Path, agents: Sequence, preset: str | None, rollouts: int, seed: int,
                       generalisation: bool, generalisation_rollouts: int,
@@ -316,6 +340,7 @@ def evaluate_cartpole(run_dir: Path, agents: Sequence, preset: str | None, rollo
     res = run_summary(run_dir, agents, preset)
     res.update({
         "expected_at_-0.5": float(pred["cost_mean"][0].mean()), "incurred_at_-0.5": float(incurred.mean()),
+        "curves_at_-0.5": figure4_curves(pred["cost_mean"][0], pred["cost_var"][0], incurred, agent.spec.dt),
         "covered": covered, "mean_cost_covered": float(cost[mask].mean()),
         "mean_cost_between": float(cost[between].mean()), "max_cost_covered": float(cost[mask].max()),
         "generalisation": gen,

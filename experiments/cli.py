@@ -2,7 +2,7 @@
 
     spmt-rl train --preset cartpole-exp1 [--trials N] [--seed S] [--run-dir DIR]
     spmt-rl evaluate RUN_DIR [--rollouts N] [--generalisation]
-    spmt-rl report RUN_OR_SWEEP_DIR... [--figure PNG] [--covered M]
+    spmt-rl report RUN_OR_SWEEP_DIR... [--figure PNG] [--figure4 PNG] [--covered M]
     spmt-rl sweep [-m] [experiment=PRESET,...] [seed=...] [experiment.agent.FIELD=...] [hydra options]
 
 This module only parses arguments; the work is done by :mod:`spmt_rl.experiments.runs` and the
@@ -43,15 +43,18 @@ def _results_files(dirs: list[Path]) -> list[Path]:
     return files
 
 
-def report(run_dirs: list[Path], figure: Path | None = None, covered: float | None = None) -> str:
+def report(run_dirs: list[Path], figure: Path | None = None, covered: float | None = None,
+           figure4: Path | None = None) -> str:
     """The table of runs' ``results.json`` beside the paper's numbers, and the runs pooled by configuration
     over their seeds; with ``figure``, also the seed-averaged cost curves of every experiment in one plot
-    saved there (PNG). A directory that is not a run (a sweep's) stands for every evaluated run below it.
+    saved there (PNG); with ``figure4``, the paper's Figure 4 over seeds, one panel per experiment
+    (:func:`~spmt_rl.experiments.figures.comparison_figure4`). A directory that is not a run (a sweep's) stands
+    for every evaluated run below it.
     With ``covered`` (m), every cart-pole run is judged over ``|tau| <= covered`` instead of its preset's range
     (:func:`~spmt_rl.experiments.report.judged_over`). Arm runs get their own table
     (:func:`~spmt_rl.experiments.arm.arm_report`) and figure, the paper's Figure 6 over seeds
     (:func:`~spmt_rl.experiments.arm.pooled_arm_figure`)."""
-    from .figures import comparison_figure
+    from .figures import comparison_figure, comparison_figure4
     from .report import aggregate_seeds, judged_over, report_table
 
     rows = [json.loads(f.read_text()) for f in _results_files(run_dirs)]
@@ -59,8 +62,8 @@ def report(run_dirs: list[Path], figure: Path | None = None, covered: float | No
     if arm:
         if len(arm) != len(rows):
             raise ValueError("report cart-pole and arm runs separately: these directories hold both")
-        if covered is not None:
-            raise ValueError("covered judges cart-pole runs over a range of targets; these are arm runs")
+        if covered is not None or figure4 is not None:
+            raise ValueError("covered and figure4 are for cart-pole runs; these are arm runs")
         from .arm import arm_report, pooled_arm_figure
 
         if figure is not None:
@@ -70,10 +73,11 @@ def report(run_dirs: list[Path], figure: Path | None = None, covered: float | No
         return arm_report(arm)
     if covered is not None:
         rows = [judged_over(r, covered) for r in rows]
-    if figure is not None:
-        figure.parent.mkdir(parents=True, exist_ok=True)
-        comparison_figure(aggregate_seeds(rows)).savefig(figure)
-        log.info("figure: %s", figure)
+    for path, draw in ((figure, comparison_figure), (figure4, comparison_figure4)):
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            draw(aggregate_seeds(rows)).savefig(path)
+            log.info("figure: %s", path)
     return report_table(rows)
 
 
@@ -137,6 +141,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--figure", type=Path, default=None,
                    help="also save the experiments' seed-averaged cost curves in one plot (PNG; arm runs: the "
                         "seed-averaged distance curves per block, Figure 6)")
+    r.add_argument("--figure4", type=Path, default=None,
+                   help="also save the paper's Figure 4 over seeds: predicted against incurred cost per step at "
+                        "tau = -0.5 m, one panel per experiment (PNG)")
     r.add_argument("--covered", type=_positive_float, default=None, metavar="M",
                    help="judge every run over the test targets with |tau| <= M (m) instead of its preset's "
                         "range (the paper's 1.2; cartpole-auto: 1.5), to compare experiments over one range")
@@ -173,7 +180,7 @@ def _run(args: argparse.Namespace) -> int:
         log.info("done: %d trials, last cost sum %.3f", len(agent.history), agent.history[-1]["cost_sum"])
         log.info("logs and checkpoint in %s (tensorboard --logdir %s)", run_dir, run_dir)
     elif args.command == "report":
-        sys.stdout.write(report(args.run_dirs, args.figure, args.covered) + "\n")
+        sys.stdout.write(report(args.run_dirs, args.figure, args.covered, args.figure4) + "\n")
     else:
         from .runs import evaluate
 

@@ -10,7 +10,7 @@ import numpy as np
 
 from spmt_rl.rollout import rollout
 
-__all__ = ["comparison_figure", "figure3", "figure4", "filmstrip"]
+__all__ = ["comparison_figure", "comparison_figure4", "figure3", "figure4", "filmstrip"]
 
 
 def figure3(
@@ -99,6 +99,45 @@ def comparison_figure(groups: Sequence[dict[str, Any]], title: str = "", thresho
     ax.set(xlabel="test target cart position tau [m]", ylabel="mean cost per step (4 s)", ylim=(0, None),
            title=title or "cost per step at the test targets (circles: training targets; band: seed range)")
     ax.legend(loc="upper center", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def comparison_figure4(groups: Sequence[dict[str, Any]]):
+    """Figure 4 over seeds, one panel per experiment: predicted expected cost against incurred cost at -0.5 m.
+
+    Each experiment (an :func:`~spmt_rl.experiments.report.aggregate_seeds` entry with
+    ``expected_curves_at_-0.5``) is drawn as the seed average of its runs' predicted expected cost per step
+    and of their incurred cost (each the mean of its test rollouts), each with a band from the lowest to the
+    highest seed at each step.
+
+    Returns:
+        A matplotlib ``Figure``.
+
+    Raises:
+        ValueError: no entry has the curves (``results.json`` written before they were recorded: evaluate
+            the runs again with ``--generalisation``).
+    """
+    from matplotlib.figure import Figure
+
+    drawn = [g for g in groups if g.get("expected_curves_at_-0.5")]
+    if not drawn:
+        raise ValueError("no experiment has Figure 4's curves ('curves_at_-0.5' in results.json): evaluate its "
+                         "runs again with --generalisation")
+    fig = Figure(figsize=(4.0 * len(drawn), 3.5), dpi=100)
+    axes = np.atleast_1d(fig.subplots(1, len(drawn), sharey=True))
+    for ax, g in zip(axes, drawn, strict=True):
+        for key, color, ls, label in (("expected_curves_at_-0.5", "tab:blue", "-", "predicted expected cost"),
+                                      ("incurred_curves_at_-0.5", "tab:red", "--", "incurred cost")):
+            curves = np.asarray(g[key], dtype=np.float64)  # (n, H)
+            t = g["dt"] * np.arange(1, curves.shape[1] + 1)
+            ax.plot(t, curves.mean(0), color=color, ls=ls, label=label)
+            if len(curves) > 1:
+                ax.fill_between(t, curves.min(0), curves.max(0), color=color, alpha=0.2, lw=0)
+        ax.set(xlabel="time [s]", ylim=(-0.05, 1.05), title=f"{g['group']}\n({g['n']} seed{'s' * (g['n'] > 1)})")
+        ax.title.set_fontsize(9)
+    axes[0].set_ylabel("cost per step at tau = -0.5 m")
+    axes[0].legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     return fig
 

@@ -149,7 +149,10 @@ def aggregate_seeds(rows: Sequence[dict[str, Any]], covered: float = 1.2) -> lis
         run lacks the number); and, where every run has the same test targets, ``targets`` `(T,)`, ``seed_curves``
         `(n, T)` (each seed's mean cost per step per test target), ``seed_mean_curve`` `(T,)` (their
         average over seeds), ``training_targets`` (of the first run) and ``max_seed_mean_covered`` (its
-        maximum over ``|tau| <= covered``: the number the paper's "<= 0.3 at every covered target" is about).
+        maximum over ``|tau| <= covered``: the number the paper's "<= 0.3 at every covered target" is about);
+        where every run has Figure 4's curves (``curves_at_-0.5``) of one horizon, ``expected_curves_at_-0.5``
+        and ``incurred_curves_at_-0.5`` `(n, H)` (each seed's predicted and incurred cost per step at
+        ``tau = -0.5``) and ``dt``.
 
     Raises:
         ValueError: two runs of one experiment share a seed (a run given twice).
@@ -190,6 +193,11 @@ def aggregate_seeds(rows: Sequence[dict[str, Any]], covered: float = 1.2) -> lis
                 agg["seed_curves"] = curves.tolist()
                 agg["seed_mean_curve"] = curve.tolist()
                 agg["max_seed_mean_covered"] = float(curve[inside].max()) if inside.any() else None
+        fours = [r.get("curves_at_-0.5") for r in runs]
+        if all(f is not None for f in fours) and len({len(f["expected_cost"]) for f in fours}) == 1:
+            agg["expected_curves_at_-0.5"] = [f["expected_cost"] for f in fours]
+            agg["incurred_curves_at_-0.5"] = [f["incurred_cost"] for f in fours]
+            agg["dt"] = fours[0]["dt"]
         out.append(agg)
     return out
 

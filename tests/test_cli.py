@@ -29,8 +29,15 @@ def test_cli_train_evaluate_and_resume(tmp_path):
     assert res["covered"] == 1.2 and res["max_cost_covered"] == pytest.approx(cost[np.abs(tt) <= 1.2 + 1e-9].max())
     for name in ("figure3.png", "figure4.png", "filmstrip_tau+0.3.png"):
         assert (run / "figures" / name).stat().st_size > 1000
-    table = report([run], figure=tmp_path / "cmp" / "figure3_all.png")
+    # Figure 4's numbers: their means over the horizon are the scalars of the same evaluation
+    four = res["curves_at_-0.5"]
+    assert len(four["expected_cost"]) == len(four["incurred_cost"]) == res["config"]["horizon"] == 10
+    assert np.mean(four["expected_cost"]) == pytest.approx(res["expected_at_-0.5"], rel=1e-12)
+    assert np.mean(four["incurred_cost"]) == pytest.approx(res["incurred_at_-0.5"], rel=1e-12)
+    assert four["rollouts"] == res["generalisation"]["rollouts"] and min(four["expected_cost_sd"]) >= 0 and min(four["incurred_cost_sd"]) >= 0
+    table = report([run], figure=tmp_path / "cmp" / "figure3_all.png", figure4=tmp_path / "cmp" / "figure4_all.png")
     assert (tmp_path / "cmp" / "figure3_all.png").stat().st_size > 1000
+    assert (tmp_path / "cmp" / "figure4_all.png").stat().st_size > 1000
     assert res["name"] in table and "0.2399" not in table  # a tiny preset has no paper numbers
     # the run is named by its directory and carries the agent's settings, which tell experiments apart
     assert res["name"] == "run" and res["preset"] == "cartpole-tiny" and "seed" not in res["config"]

@@ -176,3 +176,31 @@ def test_report_command_judges_every_run_over_the_range_given(tmp_path, capsys):
     for bad in ("0", "-1", "nan", "inf"):
         with pytest.raises(SystemExit):
             main(["report", str(tmp_path), "--covered", bad])
+
+
+def test_figure4_curves_are_pooled_per_experiment_and_drawn():
+    """Each run's predicted and incurred cost per step at -0.5 m (``curves_at_-0.5``) are pooled per experiment
+    and drawn one panel each; runs evaluated before the curves were recorded have none, and say so."""
+    from spmt_rl.experiments.cartpole import figure4_curves
+    from spmt_rl.experiments.figures import comparison_figure4
+
+    incurred = np.array([[0.9, 0.5, 0.1], [0.7, 0.3, 0.1]])  # (R, H)
+    four = figure4_curves([0.8, 0.4, 0.2], [0.04, -1e-18, 0.0], incurred, dt=0.1)
+    assert four["expected_cost_sd"] == pytest.approx([0.2, 0.0, 0.0])  # a round-off negative variance is 0
+    assert four["incurred_cost"] == pytest.approx([0.8, 0.4, 0.1])
+    assert four["incurred_cost_sd"] == pytest.approx([np.sqrt(0.02), np.sqrt(0.02), 0.0])
+    assert (four["rollouts"], four["dt"]) == (2, 0.1)
+    assert figure4_curves([0.8], [0.0], [[0.5]], 0.1)["incurred_cost_sd"] == [0.0]  # one rollout: no spread
+    curve = [0.9, 0.3, 0.2, 0.3, 0.8]
+    rows = [{**results_row("cartpole-exp1", s, 0.27, curve),
+             "curves_at_-0.5": figure4_curves([0.8, 0.4, 0.2 + s], [0, 0, 0], incurred, 0.1)} for s in (0, 1)]
+    old = results_row("cartpole-exp3", 0, 0.4, curve)  # no curves
+    g1, g3 = aggregate_seeds([*rows, old])
+    np.testing.assert_allclose(g1["expected_curves_at_-0.5"], [[0.8, 0.4, 0.2], [0.8, 0.4, 1.2]])
+    np.testing.assert_allclose(g1["incurred_curves_at_-0.5"], [[0.8, 0.4, 0.1]] * 2)
+    assert g1["dt"] == 0.1 and "expected_curves_at_-0.5" not in g3
+    fig = comparison_figure4([g1, g3])
+    assert len(fig.axes) == 1 and fig.axes[0].get_title().startswith("cartpole-exp1")
+    np.testing.assert_allclose(fig.axes[0].lines[0].get_ydata(), [0.8, 0.4, 0.7])  # the seed mean
+    with pytest.raises(ValueError, match="evaluate its runs again with --generalisation"):
+        comparison_figure4([g3])
