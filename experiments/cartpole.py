@@ -31,7 +31,7 @@ import numpy as np
 
 from spmt_rl.rollout import PolicyFn, rollout
 
-from .figures import figure3, figure4, filmstrip
+from .figures import figure3, figure4, figure4_curves, filmstrip
 from .results import run_summary, se95, write_results
 
 __all__ = [
@@ -40,7 +40,6 @@ __all__ = [
     "covered_mask",
     "evaluate_cartpole",
     "evaluate_generalisation",
-    "figure4_curves",
     "nearest_controller_policy",
     "rollout_costs",
     "swing_up_times",
@@ -261,29 +260,6 @@ def swing_up_times(costs: np.ndarray, threshold: float = 0.5, dt: float = DT) ->
     below = costs < threshold
     first = np.argmax(below, -1).astype(np.float64) + 1
     return np.where(below.any(-1), first * dt, np.inf)
-
-
-def figure4_curves(predicted_mean, predicted_var, incurred, dt: float) -> dict[str, Any]:
-    """The numbers behind Figure 4 at one target, as ``results.json`` keeps them (``curves_at_-0.5``).
-
-    Args:
-        predicted_mean: `(H,)` predicted expected cost after each step.
-        predicted_var: `(H,)` its variance.
-        incurred: `(R, H)` incurred costs of ``R`` rollouts.
-        dt: control period in s.
-
-    Returns:
-        ``expected_cost`` and ``expected_cost_sd`` `(H,)`, ``incurred_cost`` (the mean over the rollouts) and
-        ``incurred_cost_sd`` `(H,)` (their sd; 0 for one rollout), ``rollouts`` and ``dt``, as lists and numbers.
-    """
-    inc = np.asarray(incurred, dtype=np.float64)
-    return {
-        "expected_cost": np.asarray(predicted_mean, dtype=np.float64).reshape(-1).tolist(),
-        "expected_cost_sd": np.sqrt(np.clip(np.asarray(predicted_var, dtype=np.float64).reshape(-1), 0, None)).tolist(),
-        "incurred_cost": inc.mean(0).tolist(),
-        "incurred_cost_sd": (inc.std(0, ddof=1) if len(inc) > 1 else np.zeros(inc.shape[1])).tolist(),
-        "rollouts": len(inc), "dt": float(dt),
-    }
 
 
 # ----------------------------------------------------------------------------- a run directory

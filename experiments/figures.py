@@ -10,7 +10,7 @@ import numpy as np
 
 from spmt_rl.rollout import rollout
 
-__all__ = ["comparison_figure", "comparison_figure4", "figure3", "figure4", "filmstrip"]
+__all__ = ["comparison_figure", "comparison_figure4", "figure3", "figure4", "figure4_curves", "filmstrip"]
 
 
 def figure3(
@@ -142,6 +142,29 @@ def comparison_figure4(groups: Sequence[dict[str, Any]]):
     return fig
 
 
+def figure4_curves(predicted_mean, predicted_var, incurred, dt: float) -> dict[str, Any]:
+    """The numbers behind Figure 4 at one target, as ``results.json`` keeps them (``curves_at_-0.5``).
+
+    Args:
+        predicted_mean: `(H,)` predicted expected cost after each step.
+        predicted_var: `(H,)` its variance.
+        incurred: `(R, H)` incurred costs of ``R`` rollouts.
+        dt: control period in s.
+
+    Returns:
+        ``expected_cost`` and ``expected_cost_sd`` `(H,)`, ``incurred_cost`` (the mean over the rollouts) and
+        ``incurred_cost_sd`` `(H,)` (their sd; 0 for one rollout), ``rollouts`` and ``dt``, as lists and numbers.
+    """
+    inc = np.asarray(incurred, dtype=np.float64)
+    return {
+        "expected_cost": np.asarray(predicted_mean, dtype=np.float64).reshape(-1).tolist(),
+        "expected_cost_sd": np.sqrt(np.clip(np.asarray(predicted_var, dtype=np.float64).reshape(-1), 0, None)).tolist(),
+        "incurred_cost": inc.mean(0).tolist(),
+        "incurred_cost_sd": (inc.std(0, ddof=1) if len(inc) > 1 else np.zeros(inc.shape[1])).tolist(),
+        "rollouts": len(inc), "dt": float(dt),
+    }
+
+
 def figure4(predicted_mean, predicted_var, incurred, dt: float, title: str = ""):
     """Figure 4: predicted expected cost per step (mean +- 1.96 sd) against the incurred cost.
 
@@ -158,12 +181,10 @@ def figure4(predicted_mean, predicted_var, incurred, dt: float, title: str = "")
     """
     from matplotlib.figure import Figure
 
-    mean = np.asarray(predicted_mean, dtype=np.float64).reshape(-1)
-    sd = np.sqrt(np.clip(np.asarray(predicted_var, dtype=np.float64).reshape(-1), 0, None))
     inc = np.asarray(incurred, dtype=np.float64)
-    inc = inc[None, :] if inc.ndim == 1 else inc
-    inc_mean = inc.mean(0)
-    inc_sd = inc.std(0, ddof=1) if len(inc) > 1 else np.zeros_like(inc_mean)
+    curves = figure4_curves(predicted_mean, predicted_var, inc[None, :] if inc.ndim == 1 else inc, dt)
+    mean, sd = np.asarray(curves["expected_cost"]), np.asarray(curves["expected_cost_sd"])
+    inc_mean, inc_sd = np.asarray(curves["incurred_cost"]), np.asarray(curves["incurred_cost_sd"])
 
     fig = Figure(figsize=(6, 3.5), dpi=100)
     ax = fig.subplots()
@@ -173,7 +194,7 @@ def figure4(predicted_mean, predicted_var, incurred, dt: float, title: str = "")
                     label="predicted 95 %")  # fmt: skip
     ax.plot(t, mean, color="tab:blue", label="predicted expected cost")
     ax.fill_between(ti, inc_mean - 1.96 * inc_sd, inc_mean + 1.96 * inc_sd, color="tab:red", alpha=0.2,
-                    label=f"incurred 95 % ({len(inc)} rollouts)")  # fmt: skip
+                    label=f"incurred 95 % ({curves['rollouts']} rollouts)")  # fmt: skip
     ax.plot(ti, inc_mean, color="tab:red", ls="--", label="incurred cost (mean)")
     ax.set(xlabel="time [s]", ylabel="cost per step", ylim=(-0.05, 1.05), title=title)
     ax.legend(loc="upper right", fontsize=8)

@@ -34,7 +34,8 @@ def test_cli_train_evaluate_and_resume(tmp_path):
     assert len(four["expected_cost"]) == len(four["incurred_cost"]) == res["config"]["horizon"] == 10
     assert np.mean(four["expected_cost"]) == pytest.approx(res["expected_at_-0.5"], rel=1e-12)
     assert np.mean(four["incurred_cost"]) == pytest.approx(res["incurred_at_-0.5"], rel=1e-12)
-    assert four["rollouts"] == res["generalisation"]["rollouts"] and min(four["expected_cost_sd"]) >= 0 and min(four["incurred_cost_sd"]) >= 0
+    assert four["rollouts"] == res["generalisation"]["rollouts"]
+    assert min(four["expected_cost_sd"]) >= 0 and min(four["incurred_cost_sd"]) >= 0
     table = report([run], figure=tmp_path / "cmp" / "figure3_all.png", figure4=tmp_path / "cmp" / "figure4_all.png")
     assert (tmp_path / "cmp" / "figure3_all.png").stat().st_size > 1000
     assert (tmp_path / "cmp" / "figure4_all.png").stat().st_size > 1000

@@ -181,8 +181,7 @@ def test_report_command_judges_every_run_over_the_range_given(tmp_path, capsys):
 def test_figure4_curves_are_pooled_per_experiment_and_drawn():
     """Each run's predicted and incurred cost per step at -0.5 m (``curves_at_-0.5``) are pooled per experiment
     and drawn one panel each; runs evaluated before the curves were recorded have none, and say so."""
-    from spmt_rl.experiments.cartpole import figure4_curves
-    from spmt_rl.experiments.figures import comparison_figure4
+    from spmt_rl.experiments.figures import comparison_figure4, figure4_curves
 
     incurred = np.array([[0.9, 0.5, 0.1], [0.7, 0.3, 0.1]])  # (R, H)
     four = figure4_curves([0.8, 0.4, 0.2], [0.04, -1e-18, 0.0], incurred, dt=0.1)
