@@ -157,6 +157,8 @@ def aggregate_seeds(rows: Sequence[dict[str, Any]], covered: float = 1.2) -> lis
     Raises:
         ValueError: two runs of one experiment share a seed (a run given twice).
     """
+    from .cartpole import covered_mask
+
     groups: dict[str, list[dict[str, Any]]] = {}
     for r in rows:
         groups.setdefault(_group_key(r), []).append(r)
@@ -188,7 +190,7 @@ def aggregate_seeds(rows: Sequence[dict[str, Any]], covered: float = 1.2) -> lis
                 if len(ranges) > 1:
                     raise ValueError(f"experiment {key!r} mixes judged ranges {sorted(ranges)}")
                 agg["covered"] = ranges.pop()
-                inside = np.abs(tts[0]) <= agg["covered"] + 1e-9
+                inside = covered_mask(tts[0], agg["covered"])
                 agg["targets"] = tts[0].tolist()
                 agg["seed_curves"] = curves.tolist()
                 agg["seed_mean_curve"] = curve.tolist()
