@@ -41,6 +41,31 @@ def real(name: str, value, accepted: str, ok=lambda v: True):
     return value
 
 
+def real_array(name: str, value, accepted: str, shape_ok=lambda shape: True) -> np.ndarray:
+    """``value`` as a new float64 array if it holds real numbers (not bools), of a shape that passes
+    ``shape_ok``, all finite.
+
+    ``TypeError`` for bools, strings, complex numbers and other objects; ``ValueError`` for a ragged
+    nesting, a shape ``shape_ok`` refuses, or NaN/inf (the message names the first such element).
+    ``accepted`` says what is wanted, shape included (e.g. ``"4 real numbers, shape (4,)"``).
+    """
+    try:
+        raw = np.asarray(value)
+    except (TypeError, ValueError):  # e.g. a ragged nested list
+        raise ValueError(f"{name} must be {accepted}, got {reprlib.repr(value)}") from None
+    if raw.dtype.kind not in "iuf" or contains_bool(value):
+        raise TypeError(f"{name} must be {accepted}, got {reprlib.repr(value)} ({kind(value, raw)})")
+    if not shape_ok(raw.shape):
+        raise ValueError(f"{name} must be {accepted}, got shape {raw.shape}")
+    arr = np.array(raw, dtype=np.float64)  # a copy: the caller's array may change
+    finite = np.isfinite(arr)
+    if not finite.all():
+        first = tuple(int(i) for i in np.unravel_index(np.argmin(finite), arr.shape)) if arr.ndim else ()
+        where = f"[{', '.join(str(i) for i in first)}]" if first else ""
+        raise ValueError(f"{name} must be {accepted}, all finite; {name}{where} is {arr[first]}")
+    return arr
+
+
 def count(name: str, value, accepted: str, ok=lambda v: True) -> int:
     """``value`` as an ``int`` if it is an integer (not a bool) satisfying ``ok``."""
     if isinstance(value, bool | np.bool_) or not isinstance(value, int | np.integer):

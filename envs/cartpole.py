@@ -187,19 +187,7 @@ def _check_action(action, batch: tuple[int, ...]) -> np.ndarray:
     wrong shape or NaN/inf. Clipping to ``[-1, 1]`` is the caller's.
     """
     shape = batch + (1,)
-    try:
-        arr = np.asarray(action)
-    except (TypeError, ValueError):  # e.g. a ragged nested list
-        raise ValueError(f"action must be real numbers of shape {shape}, got {reprlib.repr(action)}") from None
-    if arr.dtype.kind not in "iuf" or check.contains_bool(action):
-        raise TypeError(
-            f"action must be real numbers (shape {shape}), got {reprlib.repr(action)} ({check.kind(action, arr)})"
-        )
-    if arr.shape != shape:
-        raise ValueError(f"action must have shape {shape}, got {arr.shape}")
-    arr = arr.astype(np.float64)
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"action must be finite, got {arr.ravel()}")
+    arr = check.real_array("action", action, f"real numbers of shape {shape}", lambda s: s == shape)
     return arr[..., 0]
 
 
@@ -533,20 +521,14 @@ class SPMTCartPoleVectorEnv(_GoalCartPoleMixin, VectorEnv):
     def _check_targets(self, target) -> np.ndarray:
         """The ``(num_envs,)`` float64 targets of ``reset(options={"target": ...})``."""
         n = self.num_envs
-        try:
-            raw = np.asarray(target)
-        except (TypeError, ValueError):
-            raise ValueError(f"target must be a number or {n} numbers, got {reprlib.repr(target)}") from None
-        if raw.dtype.kind not in "iuf" or check.contains_bool(target):
-            raise TypeError(f"target must be real numbers, got {reprlib.repr(target)} ({check.kind(target, raw)})")
-        if raw.shape not in ((), (1,), (n,), (n, 1)):
-            raise ValueError(
-                f"target must be a scalar or have shape (1,), ({n},) or ({n}, 1) (one per sub-environment), "
-                f"got shape {raw.shape}"
-            )
-        arr = np.asarray(target, dtype=np.float64)
+        arr = check.real_array(
+            "target",
+            target,
+            f"a number or {n} numbers (one per sub-environment): a scalar or shape (1,), ({n},) or ({n}, 1)",
+            lambda s: s in ((), (1,), (n,), (n, 1)),
+        )
         t = np.broadcast_to(arr.reshape(n) if arr.ndim == 2 else arr, (n,)).copy()
-        if raw.size == 1:  # one target for all sub-environments
+        if arr.size == 1:  # one target for all sub-environments
             self.goal_spec.check_target(t[0])
             return t
         for i, ti in enumerate(t):

@@ -81,7 +81,7 @@ through the tower; the start spread is the paper's (95 % within a sphere of radi
 from __future__ import annotations
 
 import functools
-import reprlib
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -156,20 +156,7 @@ def tower_goal_rule(target: np.ndarray, tower_position: tuple[float, float], max
 # ----------------------------------------------------------------------------- argument checks
 def _point(name: str, value, n: int, accepted: str) -> np.ndarray:
     """``n`` finite real numbers as a float64 `(n,)` array (any shape with ``n`` elements)."""
-    try:
-        raw = np.asarray(value)
-    except (TypeError, ValueError):  # e.g. a ragged nested list
-        raise ValueError(f"{name} must be {accepted}, got {reprlib.repr(value)}") from None
-    if raw.dtype.kind not in "iuf" or check.contains_bool(value):
-        raise TypeError(
-            f"{name} must be {accepted} (real numbers), got {reprlib.repr(value)} ({check.kind(value, raw)})"
-        )
-    if raw.size != n:
-        raise ValueError(f"{name} must be {accepted}, got {raw.size} number(s): {reprlib.repr(value)}")
-    arr = np.array(value, dtype=np.float64).reshape(n)  # a copy: the caller's array may change
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be {accepted} and finite, got {arr.tolist()}")
-    return arr
+    return check.real_array(name, value, accepted, lambda s: math.prod(s) == n).reshape(n)
 
 
 class SPMTLynxArmEnv(gym.Env):
@@ -580,22 +567,9 @@ class SPMTLynxArmEnv(gym.Env):
         return obs, reward, False, False, info
 
     def _check_action(self, action) -> np.ndarray:
-        try:
-            raw = np.asarray(action)
-        except (TypeError, ValueError):  # e.g. a ragged nested list
-            raise ValueError(f"action must be a numeric array of shape (4,), got {reprlib.repr(action)}") from None
-        if raw.dtype.kind not in "iuf" or check.contains_bool(action):
-            raise TypeError(
-                f"action must be a numeric array of shape (4,) (real numbers), got {reprlib.repr(action)} "
-                f"({check.kind(action, raw)})"
-            )
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != (4,):
-            raise ValueError(
-                f"action must have shape (4,) (base, shoulder, elbow, wrist), got shape {a.shape}"
-            )
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be finite (no NaN/inf), got {a.tolist()}")
+        a = check.real_array(
+            "action", action, "4 real numbers (base, shoulder, elbow, wrist), shape (4,)", lambda s: s == (4,)
+        )
         return np.clip(a, -1.0, 1.0)
 
     def _release(self) -> None:

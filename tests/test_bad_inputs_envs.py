@@ -555,3 +555,26 @@ def test_arm_accepted_constructor_values():
         np.testing.assert_array_equal(e.start_position, [0.10, 0.08, 0.27])
     finally:
         e.close()
+
+
+# ============================================================================= the shared array check
+def test_real_array_returns_a_float64_copy_and_names_the_first_bad_element():
+    from spmt_rl.envs import _checks as check
+
+    src = np.array([[1, 2], [3, 4]])
+    out = check.real_array("x", src, "a 2x2 array", lambda s: s == (2, 2))
+    assert out.dtype == np.float64 and out.tolist() == [[1.0, 2.0], [3.0, 4.0]]
+    src[0, 0] = 9
+    assert out[0, 0] == 1.0  # a copy, not a view of the caller's array
+    with pytest.raises(ValueError, match=r"x\[1, 0\] is nan$"):
+        check.real_array("x", [[0.0, 1.0], [NAN, INF]], "a 2x2 array")
+    with pytest.raises(ValueError, match=r"; x is inf$"):
+        check.real_array("x", INF, "a number")
+    with pytest.raises(ValueError, match=r"^x must be a 2x2 array, got shape \(4,\)$"):
+        check.real_array("x", np.zeros(4), "a 2x2 array", lambda s: s == (2, 2))
+    with pytest.raises(TypeError, match="booleans are not numbers here"):
+        check.real_array("x", [1.0, np.True_], "numbers")
+    with pytest.raises(TypeError, match="dtype complex128"):
+        check.real_array("x", np.zeros(2, dtype=complex), "numbers")
+    with pytest.raises(ValueError, match="x must be numbers, got"):
+        check.real_array("x", [[1.0], [1.0, 2.0]], "numbers")  # ragged

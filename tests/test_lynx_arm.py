@@ -212,7 +212,7 @@ def test_bad_inputs_raise(env):
     ]:
         with pytest.raises(ValueError, match=match):
             env.step(bad)
-    with pytest.raises(TypeError, match="numeric"):  # not a number at all: a type error
+    with pytest.raises(TypeError, match="real numbers"):  # not a number at all: a type error
         env.step("up")
     for k in (0, 6, -1):
         with pytest.raises(ValueError, match=r"\[1, 5\]"):
