@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from spmt_rl.agents import SPMTPILCO
 from spmt_rl.agents.spmt_pilco import check_config
@@ -206,17 +207,27 @@ def evaluate(run_dir: Path, rollouts: int = EVAL_ROLLOUTS, seed: int = EVAL_SEED
     The cart-pole: ``rollouts`` rollouts at each training target into ``evaluation.json``; with
     ``generalisation`` also the paper's protocol (:func:`spmt_rl.experiments.cartpole.evaluate_cartpole`).
     The arm: ``rollouts`` rollouts at every block (:func:`spmt_rl.experiments.arm.evaluate_arm`).
+
+    It runs on the run's own torch thread count (the agent's ``threads``, where set; restored after), as
+    training did: the predicted costs depend on it at rounding level, so a run evaluated again, alone or
+    at the end of its training, gives the same numbers.
     """
     run_dir = Path(run_dir)
     preset = read_preset(run_dir)
     env_kwargs = preset.get("env_kwargs") or {}
     env = make_env(preset["env_id"], **env_kwargs)
     agents = load_agents(run_dir, env)
-    if preset["env_id"] == "SPMTLynxArm-v0":
-        from .arm import evaluate_arm
+    before = torch.get_num_threads()
+    if agents[0].config.threads is not None:
+        torch.set_num_threads(agents[0].config.threads)
+    try:
+        if preset["env_id"] == "SPMTLynxArm-v0":
+            from .arm import evaluate_arm
 
-        return evaluate_arm(run_dir, agents[0], env, preset["name"], rollouts, seed)
-    from .cartpole import evaluate_cartpole
+            return evaluate_arm(run_dir, agents[0], env, preset["name"], rollouts, seed)
+        from .cartpole import evaluate_cartpole
 
-    return evaluate_cartpole(run_dir, agents, preset["name"], rollouts, seed, generalisation,
-                             generalisation_rollouts, env_kwargs, covered=preset.get("covered", 1.2))  # fmt: skip
+        return evaluate_cartpole(run_dir, agents, preset["name"], rollouts, seed, generalisation,
+                                 generalisation_rollouts, env_kwargs, covered=preset.get("covered", 1.2))  # fmt: skip
+    finally:
+        torch.set_num_threads(before)

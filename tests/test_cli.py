@@ -84,6 +84,28 @@ def test_preset_env_kwargs_reach_training_and_evaluation(tmp_path, monkeypatch):
     assert runs.load_agents(run)[0].spec.cost_width == 0.5
 
 
+def test_evaluate_runs_on_the_runs_thread_count_and_restores_the_callers(tmp_path, monkeypatch):
+    """The predicted costs depend on the thread count at rounding level: evaluating a run again must use
+    the count it was trained with (the agent's ``threads``), and leave the caller's as it was."""
+    import torch
+
+    from spmt_rl.experiments import cartpole
+
+    run = tmp_path / "run"
+    runs.train("cartpole-tiny", run, trials=2, progress=False, threads=1)
+    seen = []
+    original = cartpole.evaluate_cartpole
+    monkeypatch.setattr(cartpole, "evaluate_cartpole", lambda *a, **k: seen.append(torch.get_num_threads())
+                        or original(*a, **k))
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        runs.evaluate(run, rollouts=2)
+        assert seen == [1] and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_a_run_directory_of_another_preset_seed_or_setting_is_refused(tmp_path, capsys):
     run = tmp_path / "run"
     runs.train("cartpole-tiny", run, trials=1, progress=False, policy_iters=4)
