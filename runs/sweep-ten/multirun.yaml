@@ -126,7 +126,7 @@ hydra:
     - hydra.mode=MULTIRUN
     task:
     - experiment=cartpole-exp2
-    - seed=0,2,4,6,8
+    - seed=1,3,5,7,9
   job:
     name: sweep
     chdir: false
