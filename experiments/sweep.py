@@ -112,9 +112,15 @@ def _job(cfg) -> dict:
     run_dir = Path(hc.runtime.output_dir)
     preset = OmegaConf.to_object(cfg.experiment)
     log.info("job: %s, seed %d, in %s", name, cfg.seed, run_dir)
-    job = train_and_evaluate(name, run_dir, seed=cfg.seed, config=preset, rollouts=cfg.rollouts,
-                             generalisation=cfg.generalisation, generalisation_rollouts=cfg.generalisation_rollouts,
-                             progress=cfg.progress)  # fmt: skip
+    try:
+        job = train_and_evaluate(name, run_dir, seed=cfg.seed, config=preset, rollouts=cfg.rollouts,
+                                 generalisation=cfg.generalisation, progress=cfg.progress,
+                                 generalisation_rollouts=cfg.generalisation_rollouts)  # fmt: skip
+    except Exception:
+        # Hydra holds a job's exception until the whole sweep has ended; say it now, in the job's own log
+        log.exception("job %s failed (the sweep goes on with the other jobs; its checkpoint, if any, holds the "
+                      "last finished trial)", run_dir.name)
+        raise
     log.info("job %s: %s (%d trials)", run_dir.name, job["status"], job["trials"])
     return job
 

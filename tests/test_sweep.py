@@ -94,3 +94,15 @@ def test_a_killed_sweep_started_again_skips_the_finished_job_and_resumes_the_kil
     assert "resuming" in log
     job = json.loads((second / "job.json").read_text())
     assert job["status"] == "finished" and job["trials"] == 6
+
+
+def test_a_failing_job_is_logged_at_once_in_its_own_log_and_the_others_run(tmp_path):
+    """Hydra keeps a job's exception until the sweep ends; the job's log must say it when it happens."""
+    out = sweep(tmp_path, "seed=0", "experiment.agent.num_basis=0,5", "hydra.launcher.n_jobs=1", check=False)
+    assert out.returncode != 0  # the sweep still fails at its end
+    bad, good = (tmp_path / f"cartpole-tiny-experiment.agent.num_basis={k}-seed0" for k in (0, 5))
+    log = (bad / "sweep.log").read_text()
+    assert f"job {bad.name} failed" in log and "Traceback" in log
+    assert "num_basis must be a positive integer, got 0" in log
+    assert not (bad / "job.json").exists()
+    assert json.loads((good / "job.json").read_text())["status"] == "finished"
