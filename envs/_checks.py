@@ -60,8 +60,8 @@ def real_array(name: str, value, accepted: str, shape_ok=lambda shape: True) -> 
     arr = np.array(raw, dtype=np.float64)  # a copy: the caller's array may change
     finite = np.isfinite(arr)
     if not finite.all():
-        first = tuple(int(i) for i in np.unravel_index(np.argmin(finite), arr.shape)) if arr.ndim else ()
-        where = f"[{', '.join(str(i) for i in first)}]" if first else ""
+        first = tuple(int(i) for i in np.unravel_index(np.argmin(finite), arr.shape))  # () for a scalar
+        where = f"[{', '.join(map(str, first))}]" if first else ""
         raise ValueError(f"{name} must be {accepted}, all finite; {name}{where} is {arr[first]}")
     return arr
 
