@@ -18,8 +18,10 @@ callbacks (:mod:`spmt_rl.agents.callbacks`).
 from __future__ import annotations
 
 import logging
+import math
 import os
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -47,6 +49,8 @@ _DT = torch.float64
 TARGET_STRATEGIES = ("utility", "round_robin", "random")
 TARGET_PROPOSALS = (None, "worst_predicted")
 POLICIES = ("rbf", "affine", "feedback")
+#: relative jitter put on the sparse GP's inducing-point matrix once a prediction under it has failed (kept after)
+FALLBACK_INDUCING_JITTER = 1e-8
 
 Callback = Callable[["SPMTPILCO", str, dict], "bool | None"]
 
@@ -476,18 +480,25 @@ class SPMTPILCO:
     def predict_trajectory(self, target, start_mean=None, start_cov=None) -> dict[str, np.ndarray]:
         """Predicted state and cost distributions for one or several targets (after a model fit).
 
+        If moment matching fails under the sparse GP, the prediction is repeated once with its inducing-point
+        matrix jittered (:meth:`_stabilise_model`).
+
         Returns:
             ``state_mean (B, H + 1, D)``, ``state_cov (B, H + 1, D, D)``, ``cost_mean (B, H)``, ``cost_var (B, H)``.
         """
         t = np.asarray(target, dtype=np.float64).reshape(-1, self.spec.target_dim)
         for ti in t:
             self.spec.check_target(ti)
-        with torch.no_grad():
-            traj = self._propagator()(
-                self.spec.start_mean if start_mean is None else start_mean,
+        args = (self.spec.start_mean if start_mean is None else start_mean,
                 self.spec.start_cov if start_cov is None else start_cov,
-                torch.as_tensor(self.spec.target_state(t), dtype=_DT, device=self.device),
-            )
+                torch.as_tensor(self.spec.target_state(t), dtype=_DT, device=self.device))  # fmt: skip
+        with torch.no_grad():
+            try:
+                traj = self._propagator()(*args)
+            except torch.linalg.LinAlgError:
+                if not self._stabilise_model("a prediction"):
+                    raise
+                traj = self._propagator()(*args)
         return {
             "state_mean": traj.means.cpu().numpy(), "state_cov": traj.covs.cpu().numpy(),
             "cost_mean": traj.cost_means.cpu().numpy(), "cost_var": traj.cost_vars.cpu().numpy(),
@@ -500,6 +511,21 @@ class SPMTPILCO:
             off = torch.as_tensor(off @ self.spec.target_embedding.T, dtype=_DT, device=self.device)
         return Propagator(self.spec, self.policy, self.model.factors(), self.target_cov, self.config.horizon,
                           compile=compile, target_offsets=off)
+
+    def _stabilise_model(self, what: str) -> bool:
+        """After ``what`` failed under the model: jitter the sparse GP's inducing-point matrix by
+        :data:`FALLBACK_INDUCING_JITTER` (relative, see :attr:`spmt_rl.gp.GPModel.inducing_jitter`), with a
+        warning; the caller repeats what failed. The jitter stays for the rest of the run and is saved with
+        every checkpoint. False (nothing done) for a full GP, or when the jitter is already that large.
+        """
+        m = self.model
+        if not m.is_sparse or m.inducing_jitter >= FALLBACK_INDUCING_JITTER:
+            return False
+        warnings.warn(f"{what} failed under the sparse GP model: its inducing-point kernel matrix is singular to "
+                      f"machine precision. From now on it is jittered by {FALLBACK_INDUCING_JITTER:g} relative to its "
+                      "diagonal; trying again", RuntimeWarning, stacklevel=3)  # fmt: skip
+        m.inducing_jitter = FALLBACK_INDUCING_JITTER
+        return True
 
     def _rollout(self, target: np.ndarray, random_actions: bool) -> dict[str, np.ndarray]:
         seed = int(self.np_rng.integers(2**31 - 1))
@@ -564,7 +590,9 @@ class SPMTPILCO:
 
         A non-finite loss or gradient, or a failed factorisation in the prediction (a line-search trial
         point far outside the sensible range), restores the best parameters seen and ends the search
-        with a warning (:func:`spmt_rl.optim.minimize_lbfgs`).
+        with a warning (:func:`spmt_rl.optim.minimize_lbfgs`). If that happens at the starting point under
+        the sparse GP, the search is repeated once with its inducing-point matrix jittered
+        (:meth:`_stabilise_model`); ``evaluations`` then counts both searches.
 
         Returns the best ``objective``, the ``iterations`` and ``evaluations`` (line-search points
         included) and ``trace``, the best objective after each iteration, from iteration 0 (the starting
@@ -598,6 +626,10 @@ class SPMTPILCO:
         out = {"objective": res.loss, "iterations": res.iterations, "evaluations": res.evaluations,
                "trace": list(res.trace)}
         self._emit("search_end", out)
+        if not math.isfinite(res.loss) and self._stabilise_model(f"the starting point of the {label}"):
+            retry = self.optimize_policy(max_iter, label)
+            retry["evaluations"] += res.evaluations
+            return retry
         return out
 
     def search_policy(self) -> dict[str, Any]:
@@ -807,6 +839,8 @@ class SPMTPILCO:
             rec.update(target_index=k, utilities=None if util is None else util.tolist(),
                        predicted_cost_sums=sums.tolist(), predicted_cost_sum=float(sums.mean()),
                        predicted_cost_sum_rollout_target=float(sums[i]))  # fmt: skip
+            if self.model.inducing_jitter:
+                rec["inducing_jitter"] = self.model.inducing_jitter
             t0 = time.perf_counter()
             self.rollouts.append(self._rollout(self.training_targets[k], random_actions=False))
             rec.update(rollout_s=time.perf_counter() - t0, cost_sum=float(self.rollouts[-1]["costs"].sum()))

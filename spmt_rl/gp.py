@@ -147,6 +147,9 @@ class GPModel:
         generator: random source for choosing the initial inducing inputs (a seeded ``torch.Generator`` on
             ``device``; default: one seeded with 0).
         device: where the data, the hyperparameters and the factors live (default: the CPU).
+        inducing_jitter: added to the diagonal of the sparse model's inducing-point kernel matrix ``K_mm``
+            when the factors are formed, relative to that diagonal's mean (default 0: none beyond what its
+            Cholesky needs, see :func:`robust_cholesky`). See :attr:`inducing_jitter`.
     """
 
     def __init__(
@@ -162,6 +165,7 @@ class GPModel:
         noise_floor: float = 1e-8,
         generator: torch.Generator | None = None,
         device: torch.device | str | None = None,
+        inducing_jitter: float = 0.0,
     ):
         if input_dim < 1 or output_dim < 1:
             raise ValueError(f"input_dim and output_dim must be >= 1, got {input_dim}, {output_dim}")
@@ -180,6 +184,26 @@ class GPModel:
         self._model: _BatchGP | None = None
         self._factors: GPFactors | None = None
         self._input_std: torch.Tensor | None = None
+        self.inducing_jitter = inducing_jitter
+
+    @property
+    def inducing_jitter(self) -> float:
+        """Relative jitter on the sparse model's ``K_mm`` in :meth:`factors` (the fit is unaffected).
+
+        With many inducing inputs and long lengthscales ``K_mm`` is singular to machine precision, and ``W =
+        K_mm^{-1} - Sigma`` then has entries of 1e7 to 1e11: the predictive variances cancel so badly that
+        propagated state covariances can turn indefinite, and moment matching fails. A small relative jitter
+        (1e-8) bounds ``W`` and reduces that cancellation; it is a remedy, not a guarantee. Setting it drops
+        the cached factors.
+        """
+        return self._inducing_jitter
+
+    @inducing_jitter.setter
+    def inducing_jitter(self, value: float) -> None:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not (0 <= value < 1):
+            raise ValueError(f"inducing_jitter must be a number in [0, 1), got {value!r}")
+        self._inducing_jitter = float(value)
+        self._factors = None
 
     # ----------------------------------------------------------------- data and fit
     @property
@@ -371,7 +395,7 @@ class GPModel:
         With ``K_mm = L L^T``, ``V = L^{-1} K_mn / n`` and ``B = I + V V^T = L_B L_B^T``:
         ``Sigma = L^{-T} B^{-1} L^{-1}``, ``beta = L^{-T} B^{-1} V y / n`` and
         ``W = K_mm^{-1} - Sigma = L^{-T} (I - B^{-1}) L^{-1}``; no matrix is formed whose condition
-        number scales with ``1 / n^2``.
+        number scales with ``1 / n^2``. ``K_mm`` here carries :attr:`inducing_jitter`.
         """
         X, Y = self.train_inputs, self.train_targets
         Z = self._model.covar_module.inducing_points.detach()  # (M, D), shared by the outputs
@@ -379,6 +403,8 @@ class GPModel:
         M = Z.shape[-2]
         eye = torch.eye(M, dtype=_DTYPE, device=self.device)
         Kmm = _se_kernel(Z, Z, ell, sf2)
+        if self.inducing_jitter > 0:
+            Kmm = Kmm + (self.inducing_jitter * Kmm.diagonal(dim1=-2, dim2=-1).mean(-1))[:, None, None] * eye
         Kmn = _se_kernel(Z, X, ell, sf2)
         L = robust_cholesky(Kmm, name="the inducing-point kernel matrix")
         V = torch.linalg.solve_triangular(L, Kmn, upper=False) / sn2.sqrt()[:, None, None]
@@ -419,17 +445,20 @@ class GPModel:
 
     # ----------------------------------------------------------------- persistence
     def state_dict(self) -> dict:
-        """Data, hyperparameters and (sparse) inducing inputs as plain tensors."""
+        """Data, hyperparameters, (sparse) inducing inputs and :attr:`inducing_jitter`, as plain tensors."""
         self._require_data()
         return {
             "inputs": self.train_inputs.clone(),
             "targets": self.train_targets.clone(),
             "model": {k: v.detach().clone() for k, v in self._model.state_dict().items()},
+            "inducing_jitter": torch.tensor(self.inducing_jitter, dtype=_DTYPE),
         }
 
     def load_state_dict(self, state: dict) -> None:
+        """Restore :meth:`state_dict` (one without ``inducing_jitter`` restores 0)."""
+        jitter = state.get("inducing_jitter")
         self.set_data(state["inputs"], state["targets"])
         self._model.load_state_dict(state["model"])
         self._model.eval()
-        self._factors = None
+        self.inducing_jitter = 0.0 if jitter is None else float(jitter)
 

@@ -12,6 +12,7 @@ from linear_operator.utils.errors import NotPSDError
 from spmt_rl.data import gp_input_names, transition_dataset
 from spmt_rl.gp import GPModel, robust_cholesky
 from spmt_rl.moments import gp_moments_from_factors
+from spmt_rl.moments.gp import _se_kernel
 
 
 def smooth_fn(X):
@@ -231,3 +232,59 @@ def test_fit_survives_a_nan_kernel_matrix(monkeypatch):
     with pytest.warns(RuntimeWarning, match="Cholesky failed"):
         result = model.fit()
     assert math.isfinite(result.nll) and torch.isfinite(model.lengthscales).all()
+
+
+def _sparse_model(jitter=0.0):
+    X, Y = smooth_data(200, 11, noise=0.1)
+    model = GPModel(2, 2, sparse_threshold=100, num_inducing=30, inducing_jitter=jitter)
+    model.set_data(X, Y)
+    return model, X, Y
+
+
+def test_inducing_jitter_gives_the_sgpr_factors_of_the_jittered_inducing_matrix():
+    model, X, Y = _sparse_model()
+    F0 = model.factors()
+    model.inducing_jitter = 1e-3
+    F = model.factors()
+    assert F is not F0  # setting the jitter drops the cache
+    # the textbook (unstable) SGPR formulas, fine at this size and conditioning
+    Z, ell, sf2, sn2 = F.support, model.lengthscales, model.signal_var, model.noise_var
+    eye = torch.eye(30, dtype=DT)
+    Kmm = _se_kernel(Z, Z, ell, sf2)
+    Kmm = Kmm + 1e-3 * Kmm.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] * eye
+    Kmn = _se_kernel(Z, X, ell, sf2)
+    Sigma = torch.linalg.inv(Kmm + Kmn @ Kmn.transpose(-1, -2) / sn2[:, None, None])
+    beta = (Sigma @ Kmn @ Y.T.unsqueeze(-1)).squeeze(-1) / sn2[:, None]
+    W = torch.linalg.inv(Kmm) - Sigma
+    # the textbook forms lose cond(K_mm + K_mn K_nm / n^2) * eps, about 1e-7 relative here
+    torch.testing.assert_close(F.beta, beta, rtol=1e-5, atol=1e-6 * beta.abs().max().item())
+    torch.testing.assert_close(F.inv_kernel, W, rtol=1e-5, atol=1e-6 * W.abs().max().item())
+    assert not torch.allclose(F.inv_kernel, F0.inv_kernel, rtol=1e-3, atol=0)  # the jitter is really used
+    # back to 0: the very factors of a model that never had a jitter
+    model.inducing_jitter = 0
+    plain, _, _ = _sparse_model()
+    for a, b in zip(model.factors(), plain.factors(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_inducing_jitter_is_saved_and_old_states_load_without_it():
+    model, _, _ = _sparse_model(jitter=1e-6)
+    state = model.state_dict()
+    clone = GPModel(2, 2, sparse_threshold=100, num_inducing=30)
+    clone.load_state_dict(state)
+    assert clone.inducing_jitter == 1e-6
+    for a, b in zip(model.factors(), clone.factors(), strict=True):
+        assert torch.equal(a, b)
+    del state["inducing_jitter"]  # a state saved before the jitter existed
+    clone.load_state_dict(state)
+    assert clone.inducing_jitter == 0.0
+
+
+@pytest.mark.parametrize("bad", [-1e-8, 1.0, float("nan"), float("inf"), True, "1e-8", None])
+def test_inducing_jitter_rejects_bad_values(bad):
+    with pytest.raises(ValueError, match="inducing_jitter"):
+        GPModel(2, 2, inducing_jitter=bad)
+    model = GPModel(2, 2)
+    with pytest.raises(ValueError, match="inducing_jitter"):
+        model.inducing_jitter = bad
+    assert model.inducing_jitter == 0.0

@@ -1,0 +1,122 @@
+"""An agent whose prediction fails under the sparse GP jitters the inducing-point matrix and tries again.
+
+The failure itself (a moment-matching Cholesky that breaks on an indefinite propagated covariance) comes
+from a kernel matrix singular to machine precision; here it is forced where the agent predicts, so that
+every path is exercised: the prediction, the policy search's start, a whole trial and a checkpoint.
+"""
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from helpers import DT
+
+from spmt_rl.agents.spmt_pilco import FALLBACK_INDUCING_JITTER, SPMTPILCO
+
+
+@pytest.fixture
+def sparse_agent(small_agent, tmp_path):
+    """A small agent after 3 trials with 24 transitions, past its sparse threshold (12 inducing inputs)."""
+    agent = small_agent(tmp_path, sparse_threshold=10, num_inducing=12).learn(n_trials=3)
+    assert agent.model.is_sparse and agent.model.inducing_jitter == 0.0
+    return agent
+
+
+def _fail_without_jitter(monkeypatch, always=False):
+    """Make every propagation raise a LinAlgError while the model has no inducing jitter (or always)."""
+    original = SPMTPILCO._propagator
+    calls = {"failed": 0}
+
+    def propagator(self, compile=False):
+        prop = original(self, compile)
+        if not (always or self.model.inducing_jitter == 0):
+            return prop
+
+        def broken(*args, **kwargs):
+            calls["failed"] += 1
+            torch.linalg.cholesky(-torch.eye(2, dtype=DT))
+
+        return broken
+
+    monkeypatch.setattr(SPMTPILCO, "_propagator", propagator)
+    return calls
+
+
+def _params(agent):
+    return [p.detach().clone() for p in agent.policy.parameters()]
+
+
+def test_a_failed_prediction_is_repeated_with_the_jitter_and_gives_its_exact_result(sparse_agent, monkeypatch):
+    targets = np.array([[-0.5], [0.5]])
+    sparse_agent.model.inducing_jitter = FALLBACK_INDUCING_JITTER
+    expected = sparse_agent.predict_trajectory(targets)
+    sparse_agent.model.inducing_jitter = 0.0
+    calls = _fail_without_jitter(monkeypatch)
+    with pytest.warns(RuntimeWarning, match="a prediction failed under the sparse GP model"):
+        got = sparse_agent.predict_trajectory(targets)
+    assert calls["failed"] == 1 and sparse_agent.model.inducing_jitter == FALLBACK_INDUCING_JITTER
+    for name, value in expected.items():
+        np.testing.assert_array_equal(got[name], value)
+    with warnings.catch_warnings():  # the jitter stays: no second warning, no second failure
+        warnings.simplefilter("error")
+        sparse_agent.predict_trajectory(targets)
+    assert calls["failed"] == 1
+
+
+def test_a_prediction_that_fails_with_the_jitter_too_raises(sparse_agent, monkeypatch):
+    _fail_without_jitter(monkeypatch, always=True)
+    with pytest.warns(RuntimeWarning, match="singular"), pytest.raises(torch.linalg.LinAlgError):
+        sparse_agent.predict_trajectory([0.0])
+    with pytest.raises(torch.linalg.LinAlgError):  # already jittered: raised at once
+        sparse_agent.predict_trajectory([0.0])
+
+
+def test_a_full_gp_is_left_alone_and_the_error_raised(learned, monkeypatch):
+    agent, _ = learned
+    assert not agent.model.is_sparse
+    _fail_without_jitter(monkeypatch)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(torch.linalg.LinAlgError):
+            agent.predict_trajectory([0.0])
+    assert agent.model.inducing_jitter == 0.0
+
+
+def test_a_search_that_cannot_evaluate_its_start_is_repeated_with_the_jitter(sparse_agent, monkeypatch):
+    start = _params(sparse_agent)
+    sparse_agent.model.inducing_jitter = FALLBACK_INDUCING_JITTER
+    expected = sparse_agent.optimize_policy(max_iter=2)
+    expected_params = _params(sparse_agent)
+    with torch.no_grad():
+        for p, v in zip(sparse_agent.policy.parameters(), start, strict=True):
+            p.copy_(v)
+    sparse_agent.model.inducing_jitter = 0.0
+    _fail_without_jitter(monkeypatch)
+    with pytest.warns(RuntimeWarning) as record:
+        got = sparse_agent.optimize_policy(max_iter=2)
+    messages = [str(w.message) for w in record]
+    assert any("policy search stopped early: linear algebra failed" in m for m in messages)
+    assert any(m.startswith("the starting point of the policy search failed under the sparse GP") for m in messages)
+    assert got["objective"] == expected["objective"] and got["trace"] == expected["trace"]
+    assert got["iterations"] == expected["iterations"]
+    assert got["evaluations"] == expected["evaluations"] + 1  # the failed start counts
+    for p, q in zip(_params(sparse_agent), expected_params, strict=True):
+        assert torch.equal(p, q)
+
+
+def test_a_trial_goes_on_records_the_jitter_and_the_checkpoint_keeps_it(sparse_agent, monkeypatch):
+    agent = sparse_agent
+    log_dir = agent.log_dir
+    assert all("inducing_jitter" not in rec for rec in agent.history)  # a run that never failed
+    _fail_without_jitter(monkeypatch)
+    with pytest.warns(RuntimeWarning, match="singular"):
+        agent.learn(n_trials=4)
+    rec = agent.history[-1]
+    assert rec["trial"] == 3 and rec["inducing_jitter"] == FALLBACK_INDUCING_JITTER
+    assert np.isfinite(rec["policy_objective"]) and np.isfinite(rec["predicted_cost_sums"]).all()
+    monkeypatch.undo()
+    loaded = SPMTPILCO.load(log_dir / "checkpoint.pt", agent.env, progress=False)
+    assert loaded.model.inducing_jitter == FALLBACK_INDUCING_JITTER
+    for a, b in zip(loaded.model.factors(), agent.model.factors(), strict=True):
+        assert torch.equal(a, b)
