@@ -188,6 +188,7 @@ def log_trial(writer, agent, rec: dict[str, Any], predicted: dict[str, np.ndarra
         "rollout/target": float(np.asarray(rec["target"]).reshape(-1)[0]),
         "rollout/predicted_cost_sum": rec.get("predicted_cost_sum"),
         "model/nll": rec.get("nll"),
+        "model/predicted_cov_min_eig": rec.get("predicted_cov_min_eig"),
         "policy/objective": rec.get("policy_objective"),
         "policy/lbfgs_iterations": rec.get("policy_iterations"),
         "time/model_fit_s": rec.get("model_fit_s"),

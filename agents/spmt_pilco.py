@@ -51,6 +51,8 @@ TARGET_PROPOSALS = (None, "worst_predicted")
 POLICIES = ("rbf", "affine", "feedback")
 #: relative jitter put on the sparse GP's inducing-point matrix once a prediction under it has failed (kept after)
 FALLBACK_INDUCING_JITTER = 1e-8
+#: a predicted state covariance whose smallest eigenvalue is below -this times its largest is reported
+INDEFINITE_TOLERANCE = 1e-9
 
 Callback = Callable[["SPMTPILCO", str, dict], "bool | None"]
 
@@ -841,6 +843,7 @@ class SPMTPILCO:
                        predicted_cost_sum_rollout_target=float(sums[i]))  # fmt: skip
             if self.model.inducing_jitter:
                 rec["inducing_jitter"] = self.model.inducing_jitter
+            rec["predicted_cov_min_eig"] = _check_definite(pred_all["state_cov"], trial)
             t0 = time.perf_counter()
             self.rollouts.append(self._rollout(self.training_targets[k], random_actions=False))
             rec.update(rollout_s=time.perf_counter() - t0, cost_sum=float(self.rollouts[-1]["costs"].sum()))
@@ -911,6 +914,19 @@ class SPMTPILCO:
             raise ValueError(f"{e}. The checkpoint before it, {prev}, is kept: copy it over {path} to resume "
                              "from one trial earlier") from None
         return agent
+
+
+def _check_definite(covs: np.ndarray, trial: int) -> float:
+    """The smallest eigenvalue of the predicted state covariances `(..., D, D)` relative to each one's largest
+    (over all targets and steps); warns if it is below ``-INDEFINITE_TOLERANCE``."""
+    eig = np.linalg.eigvalsh(covs)
+    worst = float((eig[..., 0] / np.maximum(eig[..., -1], np.finfo(np.float64).tiny)).min())
+    if worst < -INDEFINITE_TOLERANCE:
+        warnings.warn(f"trial {trial}: a predicted state covariance is indefinite (smallest eigenvalue {worst:.1e} "
+                      "times its largest): moment matching has lost precision, so the predicted costs are "
+                      "unreliable. A sparse GP with a singular inducing-point matrix does this (see "
+                      "GPModel.inducing_jitter)", RuntimeWarning, stacklevel=3)  # fmt: skip
+    return worst
 
 
 def _hms(seconds: float) -> str:

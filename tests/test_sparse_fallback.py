@@ -1,4 +1,5 @@
-"""An agent whose prediction fails under the sparse GP jitters the inducing-point matrix and tries again.
+"""Predictions that lose precision: reported when a covariance turns indefinite, and when one fails under the
+sparse GP, the inducing-point matrix is jittered and the prediction tried again.
 
 The failure itself (a moment-matching Cholesky that breaks on an indefinite propagated covariance) comes
 from a kernel matrix singular to machine precision; here it is forced where the agent predicts, so that
@@ -12,7 +13,7 @@ import pytest
 import torch
 from helpers import DT
 
-from spmt_rl.agents.spmt_pilco import FALLBACK_INDUCING_JITTER, SPMTPILCO
+from spmt_rl.agents.spmt_pilco import FALLBACK_INDUCING_JITTER, SPMTPILCO, _check_definite
 
 
 @pytest.fixture
@@ -120,3 +121,28 @@ def test_a_trial_goes_on_records_the_jitter_and_the_checkpoint_keeps_it(sparse_a
     assert loaded.model.inducing_jitter == FALLBACK_INDUCING_JITTER
     for a, b in zip(loaded.model.factors(), agent.model.factors(), strict=True):
         assert torch.equal(a, b)
+
+
+def test_indefinite_predicted_covariances_are_measured_and_reported():
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(3, 5, 4, 4))
+    psd = A @ A.transpose(0, 1, 3, 2) + 1e-3 * np.eye(4)
+    eig = np.linalg.eigvalsh(psd)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        got = _check_definite(psd, trial=7)
+        assert got == pytest.approx((eig[..., 0] / eig[..., -1]).min(), rel=1e-12)
+        assert _check_definite(np.zeros((2, 4, 4)), trial=7) == 0.0  # a deterministic state
+        assert _check_definite(np.diag([1.0, -1e-10]), trial=7) == pytest.approx(-1e-10)  # round-off: quiet
+    bad = psd.copy()
+    bad[1, 2] = np.diag([192.0, 1.0, 1.0, -0.0067])  # as seen under a sparse GP with a singular K_mm
+    with pytest.warns(RuntimeWarning, match=r"trial 7: a predicted state covariance is indefinite \(smallest "
+                                            r"eigenvalue -3\.5e-05 times its largest\)"):
+        assert _check_definite(bad, trial=7) == pytest.approx(-0.0067 / 192)
+
+
+def test_every_policy_trial_records_how_definite_its_prediction_is(learned):
+    agent, _ = learned
+    recs = [r for r in agent.history if r["kind"] == "policy"]
+    assert recs and all(r["predicted_cov_min_eig"] > 0 for r in recs)
+    assert all("predicted_cov_min_eig" not in r for r in agent.history if r["kind"] == "random")
