@@ -126,7 +126,7 @@ hydra:
     - hydra.mode=MULTIRUN
     task:
     - experiment=cartpole-exp2
-    - seed=1,3,5,7,9
+    - seed=4
   job:
     name: sweep
     chdir: false
@@ -236,7 +236,7 @@ experiment:
   env_kwargs: {}
   description: 'Experiment 2: five targets, Xi = 0, 20 trials'
   covered: 1.2
-seed: 0
+seed: 4
 rollouts: null
 generalisation: true
 generalisation_rollouts: 100

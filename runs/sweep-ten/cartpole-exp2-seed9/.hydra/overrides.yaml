@@ -1,0 +1,2 @@
+- experiment=cartpole-exp2
+- seed=9
