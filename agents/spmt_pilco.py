@@ -30,11 +30,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from spmt_rl._checks import contains_bool
 from spmt_rl.data import transition_dataset
 from spmt_rl.gp import GPModel
 from spmt_rl.optim import minimize_lbfgs
 from spmt_rl.rollout import rollout
-from spmt_rl.spec import GoalEnvSpec, contains_bool
+from spmt_rl.spec import GoalEnvSpec
 
 from .callbacks import CheckpointCallback, ProgressCallback, TensorBoardCallback
 from .checkpoint import previous_checkpoint, read_checkpoint, restore_agent, save_checkpoint

@@ -24,7 +24,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from spmt_rl.envs import _checks as check
+from spmt_rl import _checks as check
 from spmt_rl.registration import ENVIRONMENTS
 from spmt_rl.spec import GoalEnvSpec
 

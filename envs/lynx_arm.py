@@ -88,7 +88,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from spmt_rl.envs import _checks as check
+from spmt_rl import _checks as check
 from spmt_rl.envs import lynx_kinematics as kin
 from spmt_rl.envs.lynx_grip import FINGER_CLOSED, Grip
 from spmt_rl.envs.lynx_scene import BLOCK_COLOURS, LynxScene

@@ -32,12 +32,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["GoalEnvSpec", "contains_bool"]
+from spmt_rl._checks import real_array
 
-
-def contains_bool(v) -> bool:
-    """Whether ``v`` is a bool or a (nested) list/tuple holding one (numpy would silently take it as 1.0)."""
-    return isinstance(v, bool | np.bool_) or (isinstance(v, list | tuple) and any(contains_bool(e) for e in v))
+__all__ = ["GoalEnvSpec"]
 
 
 def _frozen(a, shape: tuple[int, ...], name: str) -> np.ndarray:
@@ -233,25 +230,9 @@ class GoalEnvSpec:
         ``[target_low, target_high]`` and, where the env sets one, pass its :attr:`target_rule`; else
         ``ValueError``.
         """
-
-        expected = f"{self.target_dim} real number(s) {self.target_names}"
-        try:
-            raw = np.asarray(target)
-        except TypeError:
-            raise TypeError(f"target must be {expected}, got {target!r}") from None
-        except ValueError:  # e.g. a ragged nested list
-            raise ValueError(f"target must be {expected}, got {target!r}") from None
-        if raw.dtype.kind not in "iuf" or contains_bool(target):
-            boolean = raw.dtype.kind == "b" or contains_bool(target)
-            what = "booleans are not numbers here" if boolean else f"dtype {raw.dtype}"
-            raise TypeError(f"target must be {expected}, got {target!r} ({what})")
-        arr = np.atleast_1d(np.asarray(target, dtype=np.float64))
-        if arr.shape != (self.target_dim,):
-            raise ValueError(
-                f"target must have {self.target_dim} element(s) {self.target_names}, got shape {arr.shape}"
-            )
-        if not np.all(np.isfinite(arr)):
-            raise ValueError(f"target must be finite, got {arr.tolist()}")
+        T = self.target_dim
+        accepted = f"{T} real number{'s' if T > 1 else ''} {list(self.target_names)}"
+        arr = np.atleast_1d(real_array("target", target, accepted, lambda s: s == (T,) or (T == 1 and s == ())))
         if np.any(arr < self.target_low) or np.any(arr > self.target_high):
             raise ValueError(
                 f"target {arr.tolist()} outside the admissible range "

@@ -559,7 +559,7 @@ def test_arm_accepted_constructor_values():
 
 # ============================================================================= the shared array check
 def test_real_array_returns_a_float64_copy_and_names_the_first_bad_element():
-    from spmt_rl.envs import _checks as check
+    from spmt_rl import _checks as check
 
     src = np.array([[1, 2], [3, 4]])
     out = check.real_array("x", src, "a 2x2 array", lambda s: s == (2, 2))

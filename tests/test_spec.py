@@ -69,8 +69,12 @@ def test_spec_is_immutable_and_validates_targets():
     spec = cartpole_spec()
     with pytest.raises(ValueError):
         spec.cost_weight[0, 0] = 2.0  # read-only array
-    with pytest.raises(ValueError, match="element"):
+    with pytest.raises(ValueError, match=r"target must be 1 real number \['x_target'\], got shape \(2,\)"):
         spec.check_target([0.0, 1.0])
+    with pytest.raises(ValueError, match=r"target must be .*, all finite; target\[0\] is nan"):
+        spec.check_target([float("nan")])
+    with pytest.raises(ValueError, match=r"all finite; target is inf"):
+        spec.check_target(float("inf"))
     np.testing.assert_array_equal(spec.check_target(0.5), [0.5])
     assert spec.index("cos(theta)") == 5
     with pytest.raises(ValueError, match="unknown dimension"):

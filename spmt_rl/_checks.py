@@ -1,6 +1,6 @@
-"""Argument checks shared by the environments: each returns the accepted value or raises ``TypeError`` (a
-value of the wrong kind) or ``ValueError`` (the right kind, out of range), naming the argument, showing
-the value and saying what is accepted."""
+"""Argument checks shared by the package (goal specs, environments, the agent): each returns the accepted
+value or raises ``TypeError`` (a value of the wrong kind) or ``ValueError`` (the right kind, out of range),
+naming the argument, showing the value and saying what is accepted."""
 
 from __future__ import annotations
 
