@@ -125,8 +125,8 @@ hydra:
     - hydra.launcher.n_jobs=1
     - hydra.mode=MULTIRUN
     task:
-    - experiment=cartpole-exp2
-    - seed=4
+    - experiment=cartpole-exp3
+    - seed=6,8,9
   job:
     name: sweep
     chdir: false
@@ -163,7 +163,7 @@ hydra:
       provider: schema
     output_dir: ???
     choices:
-      experiment: cartpole-exp2
+      experiment: cartpole-exp3
       hydra/env: default
       hydra/callbacks: null
       hydra/job_logging: default
@@ -207,13 +207,13 @@ experiment:
     horizon: null
     seed: 0
     policy_iters: 150
-    policy_stall_rtol: 0.0001
+    policy_stall_rtol: null
     policy_stall_iters: 10
     policy_restarts: 1
     restart_noise: 0.1
-    restart_trials: 4
-    beam_size: 3
-    beam_trials: 8
+    restart_trials: null
+    beam_size: 1
+    beam_trials: 0
     gp_iters: 100
     target_selection: utility
     target_curriculum: 0
@@ -231,12 +231,13 @@ experiment:
     threads: 1
     compile: true
     extra: {}
-  trials: 20
-  independent: false
+  trials: 10
+  independent: true
   env_kwargs: {}
-  description: 'Experiment 2: five targets, Xi = 0, 20 trials'
+  description: 'Experiment 3: five independent single-target controllers, 10 trials
+    each'
   covered: 1.2
-seed: 4
+seed: 0
 rollouts: null
 generalisation: true
 generalisation_rollouts: 100
