@@ -126,7 +126,7 @@ hydra:
     - hydra.mode=MULTIRUN
     task:
     - experiment=cartpole-exp3
-    - seed=6,8,9
+    - seed=5,7
   job:
     name: sweep
     chdir: false
