@@ -149,7 +149,8 @@ def aggregate_seeds(rows: Sequence[dict[str, Any]], covered: float = 1.2) -> lis
         run lacks the number); and, where every run has the same test targets, ``targets`` `(T,)`, ``seed_curves``
         `(n, T)` (each seed's mean cost per step per test target), ``seed_mean_curve`` `(T,)` (their
         average over seeds), ``training_targets`` (of the first run) and ``max_seed_mean_covered`` (its
-        maximum over ``|tau| <= covered``: the number the paper's "<= 0.3 at every covered target" is about);
+        maximum over ``|tau| <= covered``: the number the paper's "<= 0.3 at every covered target" is about)
+        with ``worst_covered_target``, the first test target where it is reached;
         where every run has Figure 4's curves (``curves_at_-0.5``) of one horizon, ``expected_curves_at_-0.5``
         and ``incurred_curves_at_-0.5`` `(n, H)` (each seed's predicted and incurred cost per step at
         ``tau = -0.5``) and ``dt``.
@@ -195,6 +196,7 @@ def aggregate_seeds(rows: Sequence[dict[str, Any]], covered: float = 1.2) -> lis
                 agg["seed_curves"] = curves.tolist()
                 agg["seed_mean_curve"] = curve.tolist()
                 agg["max_seed_mean_covered"] = float(curve[inside].max()) if inside.any() else None
+                agg["worst_covered_target"] = float(tts[0][inside][np.argmax(curve[inside])]) if inside.any() else None
         fours = [r.get("curves_at_-0.5") for r in runs]
         if all(f is not None for f in fours) and len({len(f["expected_cost"]) for f in fours}) == 1:
             agg["expected_curves_at_-0.5"] = [f["expected_cost"] for f in fours]
@@ -266,7 +268,8 @@ def _pooled_table(groups: Sequence[dict[str, Any]]) -> str:
     lines = [
         (g["group"], ",".join(str(s) for s in g["seeds"]), str(g["n"]), f"{g.get('covered', 1.2):g}",
          span(g, "mean_cost_covered"),
-         "-" if g.get("max_seed_mean_covered") is None else f"{g['max_seed_mean_covered']:.4f}",
+         "-" if g.get("max_seed_mean_covered") is None
+         else f"{g['max_seed_mean_covered']:.4f} (at {g['worst_covered_target']:+g})",
          span(g, "mean_cost_between"), span(g, "incurred_at_-0.5"), *(meets(g, label) for label, _, _ in CRITERIA))
         for g in groups
     ]  # fmt: skip
@@ -274,7 +277,7 @@ def _pooled_table(groups: Sequence[dict[str, Any]]) -> str:
     out.append(
         "pooled over seeds: mean [min, max]; covered: the test targets with |tau| up to the judged range in "
         "the column before (m; the paper's 1.2 unless the preset sets another); worst covered target: the largest "
-        "cost per step there of the seed-averaged curve (the paper's claim: <= 0.3); the last columns: seeds "
-        "that meet each criterion"
+        "cost per step there of the seed-averaged curve, and where (the paper's claim: <= 0.3); the last columns: "
+        "seeds that meet each criterion"
     )
     return "\n".join(out)

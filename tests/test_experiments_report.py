@@ -53,13 +53,15 @@ def test_aggregate_seeds_pools_each_experiment_over_its_seeds():
     # The claim is about the seed-averaged curve: its worst covered target (|tau| <= 1.2), not the
     # mean of each seed's worst target (0.375 here) and not the uncovered -1.5 / +1.5.
     assert g["max_seed_mean_covered"] == pytest.approx(0.30)
+    assert g["worst_covered_target"] == -1.0  # tied with 0 m: the first
     assert groups[2]["seeds"] == [2] and groups[2]["max_seed_mean_covered"] == pytest.approx(0.40)
+    assert groups[2]["worst_covered_target"] == 1.0
     # seeds meeting each criterion: seed 0's worst covered target is 0.35, seed 1's 0.35 too; covered means 0.3, 0.2
     assert g["meets"] == {"every covered target <= 0.3": 0, "covered mean <= 0.3": 2}
     assert groups[2]["meets"] == {"every covered target <= 0.3": 0, "covered mean <= 0.3": 0}
     table = report_table(rows)
     pooled = next(line for line in table.splitlines() if line.startswith("cartpole-exp1  "))
-    assert "0.2500 [0.2000, 0.3000]" in pooled and pooled.split()[1] == "0,1" and "0.3000" in pooled
+    assert "0.2500 [0.2000, 0.3000]" in pooled and pooled.split()[1] == "0,1" and "0.3000 (at -1)" in pooled
     assert pooled.split()[-2:] == ["0/2", "2/2"]
 
 
