@@ -191,7 +191,7 @@ class GPModel:
         """Relative jitter on the sparse model's ``K_mm`` in :meth:`factors` (the fit is unaffected).
 
         With many inducing inputs and long lengthscales ``K_mm`` is singular to machine precision, and ``W =
-        K_mm^{-1} - Sigma`` then has entries of 1e7 to 1e11: the predictive variances cancel so badly that
+        K_mm^{-1} - Sigma`` then has entries of 1e6 to 1e11: the predictive variances cancel so badly that
         propagated state covariances can turn indefinite, and moment matching fails. A small relative jitter
         (1e-8) bounds ``W`` and reduces that cancellation; it is a remedy, not a guarantee. Setting it drops
         the cached factors.
