@@ -146,3 +146,46 @@ def test_every_policy_trial_records_how_definite_its_prediction_is(learned):
     recs = [r for r in agent.history if r["kind"] == "policy"]
     assert recs and all(r["predicted_cov_min_eig"] > 0 for r in recs)
     assert all("predicted_cov_min_eig" not in r for r in agent.history if r["kind"] == "random")
+
+
+def test_with_worker_processes_the_repeated_search_is_the_search_under_the_jittered_model(small_agent, tmp_path,
+                                                                                          monkeypatch):
+    """The retry sends the jittered factors to the workers: the trial is the one a run jittered from the
+    start of that trial would have had, bit for bit."""
+    from spmt_rl.agents.workers import ObjectiveWorkers
+
+    kw = dict(sparse_threshold=10, num_inducing=12, search_workers=2, training_targets=[-0.5, 0.0, 0.5, 1.0])
+    reference = small_agent(tmp_path / "a", **kw).learn(n_trials=3)
+    agent = small_agent(tmp_path / "b", **kw).learn(n_trials=3)
+    original = ObjectiveWorkers.objective
+
+    def objective(self, params):
+        if agent.model.inducing_jitter == 0:
+            torch.linalg.cholesky(-torch.eye(2, dtype=DT))
+        return original(self, params)
+
+    monkeypatch.setattr(ObjectiveWorkers, "objective", objective)
+    with pytest.warns(RuntimeWarning, match="singular"):
+        agent.learn(n_trials=4)
+    monkeypatch.undo()
+    fit = reference.model.fit  # the reference: the same trial with the jitter set right after the model fit
+
+    def fit_then_jitter(*args, **kwargs):
+        out = fit(*args, **kwargs)
+        reference.model.inducing_jitter = FALLBACK_INDUCING_JITTER
+        return out
+
+    monkeypatch.setattr(reference.model, "fit", fit_then_jitter)
+    reference.learn(n_trials=4)
+    got, want = agent.history[-1], reference.history[-1]
+    assert got["inducing_jitter"] == want["inducing_jitter"] == FALLBACK_INDUCING_JITTER
+    assert got["policy_objective"] == want["policy_objective"]
+    assert got["policy_search_traces"] == want["policy_search_traces"]
+    assert got["policy_evaluations"] == want["policy_evaluations"] + 1
+    assert got["cost_sum"] == want["cost_sum"]
+    for p, q in zip(_params(agent), _params(reference), strict=True):
+        assert torch.equal(p, q)
+    with torch.no_grad():  # and the jitter matters here: stale factors in the workers would have shown
+        jittered = reference.objective()[0].item()
+        reference.model.inducing_jitter = 0.0
+        assert reference.objective()[0].item() != jittered
