@@ -39,6 +39,7 @@ import torch
 from gpytorch.constraints import GreaterThan
 from linear_operator.utils.errors import NanError, NotPSDError
 
+from spmt_rl._checks import real
 from spmt_rl.moments import GPFactors
 from spmt_rl.moments.gp import _se_kernel
 from spmt_rl.optim import minimize_lbfgs
@@ -200,9 +201,7 @@ class GPModel:
 
     @inducing_jitter.setter
     def inducing_jitter(self, value: float) -> None:
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not (0 <= value < 1):
-            raise ValueError(f"inducing_jitter must be a number in [0, 1), got {value!r}")
-        self._inducing_jitter = float(value)
+        self._inducing_jitter = float(real("inducing_jitter", value, "a number in [0, 1)", lambda v: 0 <= v < 1))
         self._factors = None
 
     # ----------------------------------------------------------------- data and fit

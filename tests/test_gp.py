@@ -280,11 +280,15 @@ def test_inducing_jitter_is_saved_and_old_states_load_without_it():
     assert clone.inducing_jitter == 0.0
 
 
-@pytest.mark.parametrize("bad", [-1e-8, 1.0, float("nan"), float("inf"), True, "1e-8", None])
-def test_inducing_jitter_rejects_bad_values(bad):
-    with pytest.raises(ValueError, match="inducing_jitter"):
+@pytest.mark.parametrize("bad, exc", [(-1e-8, ValueError), (1.0, ValueError), (float("nan"), ValueError),
+                                      (float("inf"), ValueError), (True, TypeError), ("1e-8", TypeError),
+                                      (None, TypeError)])
+def test_inducing_jitter_rejects_bad_values(bad, exc):
+    with pytest.raises(exc, match=r"inducing_jitter must be a number in \[0, 1\)"):
         GPModel(2, 2, inducing_jitter=bad)
     model = GPModel(2, 2)
-    with pytest.raises(ValueError, match="inducing_jitter"):
+    with pytest.raises(exc, match="inducing_jitter"):
         model.inducing_jitter = bad
     assert model.inducing_jitter == 0.0
+    model.inducing_jitter = np.float32(1e-6)  # numpy numbers are numbers
+    assert model.inducing_jitter == pytest.approx(1e-6) and isinstance(model.inducing_jitter, float)
