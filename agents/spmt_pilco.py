@@ -524,9 +524,10 @@ class SPMTPILCO:
         m = self.model
         if not m.is_sparse or m.inducing_jitter >= FALLBACK_INDUCING_JITTER:
             return False
-        warnings.warn(f"{what} failed under the sparse GP model: its inducing-point kernel matrix is singular to "
-                      f"machine precision. From now on it is jittered by {FALLBACK_INDUCING_JITTER:g} relative to its "
-                      "diagonal; trying again", RuntimeWarning, stacklevel=3)  # fmt: skip
+        warnings.warn(f"{what} failed under the sparse GP model, most likely because its inducing-point kernel "
+                      "matrix is singular to machine precision. From now on that matrix is jittered by "
+                      f"{FALLBACK_INDUCING_JITTER:g} relative to its diagonal; trying again", RuntimeWarning,
+                      stacklevel=3)  # fmt: skip
         m.inducing_jitter = FALLBACK_INDUCING_JITTER
         return True
 
