@@ -195,8 +195,9 @@ def aggregate_seeds(rows: Sequence[dict[str, Any]], covered: float = 1.2) -> lis
                 agg["targets"] = tts[0].tolist()
                 agg["seed_curves"] = curves.tolist()
                 agg["seed_mean_curve"] = curve.tolist()
-                agg["max_seed_mean_covered"] = float(curve[inside].max()) if inside.any() else None
-                agg["worst_covered_target"] = float(tts[0][inside][np.argmax(curve[inside])]) if inside.any() else None
+                worst = np.flatnonzero(inside)[np.argmax(curve[inside])] if inside.any() else None
+                agg["max_seed_mean_covered"] = None if worst is None else float(curve[worst])
+                agg["worst_covered_target"] = None if worst is None else float(tts[0][worst])
         fours = [r.get("curves_at_-0.5") for r in runs]
         if all(f is not None for f in fours) and len({len(f["expected_cost"]) for f in fours}) == 1:
             agg["expected_curves_at_-0.5"] = [f["expected_cost"] for f in fours]
