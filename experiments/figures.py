@@ -138,6 +138,7 @@ def comparison_figure4(groups: Sequence[dict[str, Any]]):
         ax.title.set_fontsize(9)
     axes[0].set_ylabel("cost per step at tau = -0.5 m")
     axes[0].legend(loc="upper right", fontsize=8)
+    fig.suptitle("Figure 4 at tau = -0.5 m: seed average (band: seed range)", fontsize=10)
     fig.tight_layout()
     return fig
 

@@ -165,6 +165,7 @@ def aggregate_seeds(rows: Sequence[dict[str, Any]], covered: float = 1.2) -> lis
         groups.setdefault(_group_key(r), []).append(r)
     out = []
     for key, runs in groups.items():
+        runs = sorted(runs, key=lambda r: (r.get("seed") is None, r.get("seed") or 0))  # seeds in order
         seeds = [r.get("seed") for r in runs]
         if len(set(seeds)) != len(seeds):
             raise ValueError(f"experiment {key!r} lists seed(s) more than once: {seeds}")

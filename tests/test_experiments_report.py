@@ -34,9 +34,9 @@ def test_report_table_has_paper_numbers():
 
 def test_aggregate_seeds_pools_each_experiment_over_its_seeds():
     rows = [
-        results_row("cartpole-exp1", 0, 0.30, [0.9, 0.25, 0.35, 0.30, 0.9]),
-        results_row("cartpole-exp3", 0, 0.50, [0.9, 0.5, 0.5, 0.5, 0.9]),
         results_row("cartpole-exp1", 1, 0.20, [0.9, 0.35, 0.25, 0.20, 0.1]),
+        results_row("cartpole-exp3", 0, 0.50, [0.9, 0.5, 0.5, 0.5, 0.9]),
+        results_row("cartpole-exp1", 0, 0.30, [0.9, 0.25, 0.35, 0.30, 0.9]),
         results_row("cartpole-exp1", 2, 0.40, [0.9, 0.30, 0.30, 0.40, 0.2], policy_restarts=3),  # another experiment
         results_row("other", 0, 0.40, [0.9, 0.30, 0.30, 0.40, 0.2]),  # not a preset: off the agent's defaults
     ]
@@ -45,7 +45,8 @@ def test_aggregate_seeds_pools_each_experiment_over_its_seeds():
     assert [g["group"] for g in groups] == ["cartpole-exp1", "cartpole-exp3", "cartpole-exp1 policy_restarts=3",
                                             "other policy_iters=150"]
     g = groups[0]
-    assert g["seeds"] == [0, 1] and g["n"] == 2
+    assert g["seeds"] == [0, 1] and g["n"] == 2  # in seed order, whatever the order given
+    np.testing.assert_allclose(g["seed_curves"][0], [0.9, 0.25, 0.35, 0.30, 0.9])  # seed 0's, with its seed
     assert g["mean_cost_covered_mean"] == pytest.approx(0.25)
     assert (g["mean_cost_covered_min"], g["mean_cost_covered_max"]) == (0.20, 0.30)
     assert g["incurred_at_-0.5_mean"] == pytest.approx(0.05)
@@ -202,6 +203,7 @@ def test_figure4_curves_are_pooled_per_experiment_and_drawn():
     assert g1["dt"] == 0.1 and "expected_curves_at_-0.5" not in g3
     fig = comparison_figure4([g1, g3])
     assert len(fig.axes) == 1 and fig.axes[0].get_title().startswith("cartpole-exp1")
+    assert "band: seed range" in fig._suptitle.get_text()
     np.testing.assert_allclose(fig.axes[0].lines[0].get_ydata(), [0.8, 0.4, 0.7])  # the seed mean
     with pytest.raises(ValueError, match="evaluate its runs again with --generalisation"):
         comparison_figure4([g3])
