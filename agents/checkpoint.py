@@ -13,23 +13,31 @@ per-trial history.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import logging
 import os
 import shutil
+import socket
 import zipfile
+from collections.abc import Iterator
 from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Any
+
+try:
+    import fcntl
+except ImportError:  # not POSIX (Windows): run directories are not locked
+    fcntl = None
 
 import numpy as np
 import torch
 
 from spmt_rl import __version__
 
-__all__ = ["CHECKPOINT_FORMAT", "agent_state", "previous_checkpoint", "read_checkpoint", "read_state",
-           "restore_agent", "save_checkpoint", "write_state"]
+__all__ = ["CHECKPOINT_FORMAT", "LOCK_NAME", "RunDirectoryInUse", "agent_state", "hold_run_dir",
+           "previous_checkpoint", "read_checkpoint", "read_state", "restore_agent", "save_checkpoint", "write_state"]
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +46,51 @@ log = logging.getLogger(__name__)
 CHECKPOINT_FORMAT = 2
 _READABLE = (1, 2)
 _KEYS = {"config", "spec_state_names", "rollouts", "model", "policy", "torch_rng", "numpy_rng", "history"}
+
+
+#: The file in a run directory that the process learning there holds locked (see :func:`hold_run_dir`).
+LOCK_NAME = "learn.lock"
+
+
+class RunDirectoryInUse(RuntimeError):
+    """Another process is learning in the run directory: two would overwrite each other's checkpoints."""
+
+
+@contextlib.contextmanager
+def hold_run_dir(log_dir: str | os.PathLike | None) -> Iterator[None]:
+    """Hold ``log_dir`` for this process while the block runs (``None``: nothing to hold).
+
+    An exclusive, non-blocking ``flock`` on ``log_dir / LOCK_NAME``, which records who holds it. The
+    operating system releases it when the holder exits, however it ends, so a killed run leaves no
+    stale lock; the file itself stays. Where ``fcntl`` is missing (not POSIX) nothing is locked.
+
+    Raises:
+        RunDirectoryInUse: another process (or another open of the same directory in this one) holds it.
+    """
+    if log_dir is None or fcntl is None:
+        yield
+        return
+    log_dir = Path(log_dir)
+    log_dir.mkdir(parents=True, exist_ok=True)
+    with open(log_dir / LOCK_NAME, "a+", encoding="utf-8") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "another process"
+            raise RunDirectoryInUse(
+                f"run directory {str(log_dir)!r} is in use by {holder}: two learners there would overwrite "
+                "each other's checkpoints; wait for it to finish or stop it (it resumes from its checkpoint), "
+                "or give this one another log_dir") from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
+        f.flush()
+        try:
+            yield
+        finally:
+            f.seek(0)
+            f.truncate()  # released on close
 
 
 def agent_state(agent) -> dict[str, Any]:

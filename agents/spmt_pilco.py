@@ -38,7 +38,7 @@ from spmt_rl.rollout import rollout
 from spmt_rl.spec import GoalEnvSpec
 
 from .callbacks import CheckpointCallback, ProgressCallback, TensorBoardCallback
-from .checkpoint import previous_checkpoint, read_checkpoint, restore_agent, save_checkpoint
+from .checkpoint import hold_run_dir, previous_checkpoint, read_checkpoint, restore_agent, save_checkpoint
 from .policies import SQUASHES, Policy, PolicyFeatures, check_feedback, check_increment, make_policy
 from .propagation import Propagator, Trajectory
 from .workers import ObjectiveWorkers
@@ -783,26 +783,30 @@ class SPMTPILCO:
         ``callback(agent, event, info)`` (one or a list; see :mod:`spmt_rl.agents.callbacks` for the
         events) runs after the agent's own progress, TensorBoard and checkpoint callbacks; returning
         False after ``"model_fit"``, ``"policy_search"`` or ``"rollout"`` stops learning. Returns ``self``.
+
+        Raises:
+            RunDirectoryInUse: another process is learning in ``log_dir`` (:func:`~.checkpoint.hold_run_dir`).
         """
         n_trials = _count("n_trials", n_trials)
         extra = [] if callback is None else list(callback) if isinstance(callback, Sequence) else [callback]
-        self._callbacks = self._default_callbacks() + extra
-        self._clock = (n_trials, time.perf_counter(), time.perf_counter())  # total, start, last trial's end
-        cfg = self.config
-        if cfg.threads is not None:
-            torch.set_num_threads(cfg.threads)
-        most = cfg.max_training_targets if cfg.target_proposal is not None else len(cfg.training_targets)
-        if cfg.search_workers > 1 and most > 1:
-            self._workers = ObjectiveWorkers(min(cfg.search_workers, most), torch.get_num_threads())
-        self._emit("learn_start", {"n_trials": n_trials})
-        try:
-            self._learn(n_trials)
-        finally:
-            if self._workers is not None:
-                self._workers.close()
-                self._workers = None
-            self._emit("learn_end", {})
-            self._callbacks = []
+        with hold_run_dir(self.log_dir):  # one learner per run directory
+            self._callbacks = self._default_callbacks() + extra
+            self._clock = (n_trials, time.perf_counter(), time.perf_counter())  # total, start, last trial's end
+            cfg = self.config
+            if cfg.threads is not None:
+                torch.set_num_threads(cfg.threads)
+            most = cfg.max_training_targets if cfg.target_proposal is not None else len(cfg.training_targets)
+            if cfg.search_workers > 1 and most > 1:
+                self._workers = ObjectiveWorkers(min(cfg.search_workers, most), torch.get_num_threads())
+            self._emit("learn_start", {"n_trials": n_trials})
+            try:
+                self._learn(n_trials)
+            finally:
+                if self._workers is not None:
+                    self._workers.close()
+                    self._workers = None
+                self._emit("learn_end", {})
+                self._callbacks = []
         return self
 
     def _learn(self, n_trials: int) -> None:

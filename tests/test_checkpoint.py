@@ -111,3 +111,46 @@ def test_incomplete_or_foreign_checkpoints_raise(learned, tmp_path):
     agent.save(tmp_path / "ok.pt")
     with pytest.raises(ValueError, match="needs the env"):
         SPMTPILCO.load(tmp_path / "ok.pt")
+
+
+def test_a_run_directory_learned_in_by_another_process_is_refused(small_agent, tmp_path):
+    """Two learners in one run directory would overwrite each other's checkpoints: the second is refused,
+    names the holder and writes nothing; once the holder is gone (killed, too) the directory is free."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from spmt_rl.agents.checkpoint import LOCK_NAME, RunDirectoryInUse
+
+    run = tmp_path / "run"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from spmt_rl.agents.checkpoint import hold_run_dir\n"
+         f"with hold_run_dir({str(run)!r}):\n    print('held', flush=True); sys.stdin.read()"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline() == "held\n"
+        with pytest.raises(RunDirectoryInUse, match=rf"in use by pid {holder.pid} on .*another log_dir"):
+            small_agent(run).learn(n_trials=1)
+        assert sorted(p.name for p in run.iterdir()) == [LOCK_NAME]  # no events, no checkpoint
+    finally:
+        os.kill(holder.pid, signal.SIGKILL)  # a killed holder leaves no stale lock
+        holder.wait()
+    agent = small_agent(run).learn(n_trials=1)
+    assert len(agent.rollouts) == 1 and (run / "checkpoint.pt").exists()
+    assert (run / LOCK_NAME).read_text() == ""  # released: nobody named
+
+
+def test_learn_releases_its_run_directory_however_it_ends(small_agent, tmp_path):
+    from spmt_rl.agents.checkpoint import hold_run_dir
+
+    def fail(agent, event, info):
+        if event == "rollout":
+            raise KeyError("callback failed")
+
+    with pytest.raises(KeyError, match="callback failed"):
+        small_agent(tmp_path).learn(n_trials=1, callback=fail)
+    with hold_run_dir(tmp_path):  # free again in this process
+        pass
+    small_agent(tmp_path).learn(n_trials=1)
+    small_agent(None).learn(n_trials=1)  # no run directory: nothing to hold
