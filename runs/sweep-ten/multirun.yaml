@@ -126,7 +126,7 @@ hydra:
     - hydra.mode=MULTIRUN
     task:
     - experiment=cartpole-exp3
-    - seed=5,7
+    - seed=9
   job:
     name: sweep
     chdir: false
@@ -237,7 +237,7 @@ experiment:
   description: 'Experiment 3: five independent single-target controllers, 10 trials
     each'
   covered: 1.2
-seed: 0
+seed: 9
 rollouts: null
 generalisation: true
 generalisation_rollouts: 100

@@ -1,0 +1,2 @@
+- experiment=cartpole-exp3
+- seed=9
