@@ -20,6 +20,7 @@ import logging
 import os
 import shutil
 import socket
+import warnings
 import zipfile
 from collections.abc import Iterator
 from dataclasses import asdict, fields
@@ -62,7 +63,8 @@ def hold_run_dir(log_dir: str | os.PathLike | None) -> Iterator[None]:
 
     An exclusive, non-blocking ``flock`` on ``log_dir / LOCK_NAME``, which records who holds it. The
     operating system releases it when the holder exits, however it ends, so a killed run leaves no
-    stale lock; the file itself stays. Where ``fcntl`` is missing (not POSIX) nothing is locked.
+    stale lock; the file itself stays. Where ``fcntl`` is missing (not POSIX) nothing is locked; where the
+    file system refuses locks (some network mounts) a ``RuntimeWarning`` says so and nothing is locked.
 
     Raises:
         RunDirectoryInUse: another process (or another open of the same directory in this one) holds it.
@@ -82,15 +84,22 @@ def hold_run_dir(log_dir: str | os.PathLike | None) -> Iterator[None]:
                 f"run directory {str(log_dir)!r} is in use by {holder}: two learners there would overwrite "
                 "each other's checkpoints; wait for it to finish or stop it (it resumes from its checkpoint), "
                 "or give this one another log_dir") from None
-        f.seek(0)
-        f.truncate()
-        f.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
-        f.flush()
+        except OSError as e:  # a file system without locks (some network mounts): learn, but say so
+            warnings.warn(f"could not lock run directory {str(log_dir)!r} ({e}); a second learner there would "
+                          "not be stopped", RuntimeWarning, stacklevel=3)
+            locked = False
+        else:
+            locked = True
+            f.seek(0)
+            f.truncate()
+            f.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
+            f.flush()
         try:
             yield
         finally:
-            f.seek(0)
-            f.truncate()  # released on close
+            if locked:
+                f.seek(0)
+                f.truncate()  # nobody named; the lock itself goes with the file's close
 
 
 def agent_state(agent) -> dict[str, Any]:

@@ -154,3 +154,17 @@ def test_learn_releases_its_run_directory_however_it_ends(small_agent, tmp_path)
         pass
     small_agent(tmp_path).learn(n_trials=1)
     small_agent(None).learn(n_trials=1)  # no run directory: nothing to hold
+
+
+def test_a_file_system_without_locks_warns_and_learns(small_agent, tmp_path, monkeypatch):
+    import errno
+
+    from spmt_rl.agents import checkpoint
+
+    def no_locks(fd, op):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(checkpoint.fcntl, "flock", no_locks)
+    with pytest.warns(RuntimeWarning, match=r"could not lock run directory .*No locks available"):
+        agent = small_agent(tmp_path).learn(n_trials=1)
+    assert len(agent.rollouts) == 1 and (tmp_path / "checkpoint.pt").exists()
