@@ -143,17 +143,17 @@ def aggregate_seeds(rows: Sequence[dict[str, Any]], covered: float = 1.2) -> lis
             runs that do not record their own (``covered`` in ``results.json``, from the preset).
 
     Returns:
-        One dict per experiment, in first-seen order: ``group``, ``seeds``, ``n``; for each key of
-        :data:`POOLED` the ``mean``, ``min`` and ``max`` over seeds (``{key}_mean`` ...; None where a run
-        lacks it); ``meets``: for each of :data:`CRITERIA` the number of seeds that meet it (None where a
-        run lacks the number); and, where every run has the same test targets, ``targets`` `(T,)`, ``seed_curves``
-        `(n, T)` (each seed's mean cost per step per test target), ``seed_mean_curve`` `(T,)` (their
-        average over seeds), ``training_targets`` (of the first run) and ``max_seed_mean_covered`` (its
-        maximum over ``|tau| <= covered``: the number the paper's "<= 0.3 at every covered target" is about)
-        with ``worst_covered_target``, the first test target where it is reached;
-        where every run has Figure 4's curves (``curves_at_-0.5``) of one horizon, ``expected_curves_at_-0.5``
-        and ``incurred_curves_at_-0.5`` `(n, H)` (each seed's predicted and incurred cost per step at
-        ``tau = -0.5``) and ``dt``.
+        One dict per experiment, in first-seen order: ``group``, ``seeds`` (ascending; every per-seed list
+        follows it), ``n``; for each key of :data:`POOLED` the ``mean``, ``min`` and ``max`` over seeds
+        (``{key}_mean`` ...; None where a run lacks it); ``meets``: for each of :data:`CRITERIA` the number of
+        seeds that meet it (None where a run lacks the number); and, where every run has the same test targets,
+        ``targets`` `(T,)`, ``seed_curves`` `(n, T)` (each seed's mean cost per step per test target),
+        ``seed_mean_curve`` `(T,)` (their average over seeds), ``training_targets`` (of the first run) and
+        ``max_seed_mean_covered`` (its maximum over ``|tau| <= covered``: the number the paper's "<= 0.3 at
+        every covered target" is about) with ``worst_covered_target``, the first test target where it is
+        reached; where every run has Figure 4's curves (``curves_at_-0.5``) of one horizon,
+        ``expected_curves_at_-0.5`` and ``incurred_curves_at_-0.5`` `(n, H)` (each seed's predicted and incurred
+        cost per step at ``tau = -0.5``) and ``dt``.
 
     Raises:
         ValueError: two runs of one experiment share a seed (a run given twice).
