@@ -1,11 +1,27 @@
 """Checkpoints: a save/load round trip, an interrupted ``learn`` that resumes exactly, corrupt files."""
 
+import errno
+import os
+import signal
+import subprocess
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
-from spmt_rl.agents.checkpoint import CHECKPOINT_FORMAT, agent_state, read_checkpoint, read_state, write_state
+from spmt_rl.agents import checkpoint
+from spmt_rl.agents.checkpoint import (
+    CHECKPOINT_FORMAT,
+    LOCK_NAME,
+    RunDirectoryInUse,
+    agent_state,
+    hold_run_dir,
+    read_checkpoint,
+    read_state,
+    write_state,
+)
 from spmt_rl.agents.spmt_pilco import SPMTPILCO, AgentConfig
 
 
@@ -116,13 +132,6 @@ def test_incomplete_or_foreign_checkpoints_raise(learned, tmp_path):
 def test_a_run_directory_learned_in_by_another_process_is_refused(small_agent, tmp_path):
     """Two learners in one run directory would overwrite each other's checkpoints: the second is refused,
     names the holder and writes nothing; once the holder is gone (killed, too) the directory is free."""
-    import os
-    import signal
-    import subprocess
-    import sys
-
-    from spmt_rl.agents.checkpoint import LOCK_NAME, RunDirectoryInUse
-
     run = tmp_path / "run"
     holder = subprocess.Popen(
         [sys.executable, "-c", "import sys; from spmt_rl.agents.checkpoint import hold_run_dir\n"
@@ -142,8 +151,6 @@ def test_a_run_directory_learned_in_by_another_process_is_refused(small_agent, t
 
 
 def test_learn_releases_its_run_directory_however_it_ends(small_agent, tmp_path):
-    from spmt_rl.agents.checkpoint import hold_run_dir
-
     def fail(agent, event, info):
         if event == "rollout":
             raise KeyError("callback failed")
@@ -157,10 +164,6 @@ def test_learn_releases_its_run_directory_however_it_ends(small_agent, tmp_path)
 
 
 def test_a_file_system_without_locks_warns_and_learns(small_agent, tmp_path, monkeypatch):
-    import errno
-
-    from spmt_rl.agents import checkpoint
-
     def no_locks(fd, op):
         raise OSError(errno.ENOLCK, "No locks available")
 
