@@ -183,7 +183,7 @@ class Propagator:
         self._aug_sq = (self._aug_idx[:, None], self._aug_idx[None, :])
         self._ang_sq = (self._ang[:, None], self._ang[None, :])
         self._ang_rep = self._ang.repeat_interleave(2)
-        self._cost_weight = torch.tensor(spec.cost_weight, dtype=_DT, device=dev) / spec.cost_width**2
+        self._cost_weight = torch.tensor(spec.cost_matrix, dtype=_DT, device=dev)
 
     @staticmethod
     def _append(z: Tensor, Z: Tensor, M: Tensor, V: Tensor, C: Tensor) -> tuple[Tensor, Tensor]:

@@ -5,6 +5,7 @@
 * ``SPMTLynxArm-v0`` (:mod:`spmt_rl.envs.lynx_arm`): a PyBullet low-cost arm stacking foam blocks,
   observed by a simulated depth camera.
 
-``import spmt_rl`` registers both (:mod:`spmt_rl.registration`). Each env describes itself to a
+``import spmt_rl`` registers both (:mod:`spmt_rl.envs.registration`, where their ids, entry points and
+episode lengths are stated). Each env describes itself to a
 learner through ``env.unwrapped.goal_spec`` (:class:`spmt_rl.spec.GoalEnvSpec`).
 """

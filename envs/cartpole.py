@@ -25,8 +25,10 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from spmt_rl import _checks as check
-from spmt_rl.registration import ENVIRONMENTS
+from spmt_rl.cost import saturating
 from spmt_rl.spec import GoalEnvSpec
+
+from .registration import CARTPOLE_EPISODE_STEPS
 
 __all__ = [
     "CartPoleParams",
@@ -151,7 +153,8 @@ def tip_position(state: np.ndarray, p: CartPoleParams) -> np.ndarray:
 def cartpole_spec(p: CartPoleParams = CartPoleParams(), cost_width: float = 0.25) -> GoalEnvSpec:
     """The learner-facing description of the cart-pole.
 
-    The cost is the saturating tip-distance cost ``1 - exp(-d^2 / (2 w^2))``. On the augmented state
+    The cost is the saturating cost (:func:`spmt_rl.cost.saturating`) of the tip distance,
+    ``1 - exp(-d^2 / (2 w^2))``. On the augmented state
     ``(x, x_dot, theta_dot, theta, sin(theta), cos(theta))`` with centre ``(tau, 0, 0, pi, 0, -1)`` it is
     the quadratic form ``d^2 = (x - tau)^2 + 2 l (x - tau) sin + l^2 sin^2 + l^2 (cos + 1)^2``.
     """
@@ -195,7 +198,7 @@ def _compute_cost(achieved_goal, desired_goal, width: float) -> tuple[np.ndarray
     """Tip distance and saturating cost, broadcasting over leading dimensions."""
     diff = np.asarray(achieved_goal, dtype=np.float64) - np.asarray(desired_goal, dtype=np.float64)
     dist2 = np.sum(diff**2, axis=-1)
-    return np.sqrt(dist2), 1.0 - np.exp(-0.5 * dist2 / width**2)
+    return np.sqrt(dist2), saturating(dist2, width)
 
 
 class _GoalCartPoleMixin:
@@ -458,7 +461,7 @@ class SPMTCartPoleVectorEnv(_GoalCartPoleMixin, VectorEnv):
         self._setup(params, cost_width, obs_noise_std)
         self.num_envs = int(num_envs)
         if max_episode_steps is None:  # the registered time limit
-            max_episode_steps = ENVIRONMENTS["SPMTCartPole-v0"]["max_episode_steps"]
+            max_episode_steps = CARTPOLE_EPISODE_STEPS
         self.max_episode_steps = int(max_episode_steps)
         self.render_mode = render_mode
         self.single_observation_space = self._single_observation_space

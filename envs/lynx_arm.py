@@ -89,6 +89,7 @@ import numpy as np
 from gymnasium import spaces
 
 from spmt_rl import _checks as check
+from spmt_rl.cost import saturating
 from spmt_rl.envs import lynx_kinematics as kin
 from spmt_rl.envs.lynx_grip import FINGER_CLOSED, Grip
 from spmt_rl.envs.lynx_scene import BLOCK_COLOURS, LynxScene
@@ -491,7 +492,7 @@ class SPMTLynxArmEnv(gym.Env):
             "tracked": bool(self._tracked),
             "tracked_pixels": int(self._tracked_pixels),
             "distance": d,
-            "cost": float(1.0 - np.exp(-0.5 * d**2 / self.cost_width**2)),
+            "cost": float(saturating(d**2, self.cost_width)),
             "true_distance": float(np.linalg.norm(truth - self._goal)),
             "aim_distance": float(np.linalg.norm(self._estimate - self._goal - [0.0, 0.0, self.release_height])),
             "n_blocks": self._n_blocks,
@@ -589,7 +590,7 @@ class SPMTLynxArmEnv(gym.Env):
         a = np.asarray(achieved_goal, dtype=np.float64)
         g = np.asarray(desired_goal, dtype=np.float64)
         d2 = np.sum((a - g) ** 2, axis=-1)
-        return -(1.0 - np.exp(-0.5 * d2 / self.cost_width**2))
+        return -saturating(d2, self.cost_width)
 
     def compute_terminated(self, achieved_goal, desired_goal, info=None) -> np.ndarray:
         """Never terminates (fixed-horizon task): ``False`` of shape ``(...)``."""

@@ -207,7 +207,7 @@ def make_env(env_id: str, **kwargs):
     """``gym.make(env_id, **kwargs)`` with the spmt-rl environments registered."""
     import gymnasium as gym
 
-    from spmt_rl.registration import register_envs
+    from spmt_rl.envs.registration import register_envs
 
     register_envs()
     return gym.make(env_id, **kwargs)

@@ -8,7 +8,7 @@ Layers: :mod:`spmt_rl` itself holds the maths and data (``moments``, ``gp``, ``s
 other; :mod:`spmt_rl.experiments` (presets, protocols, reports, the ``spmt-rl`` command) sits on top.
 """
 
-from spmt_rl.registration import register_envs as _register_envs
+from spmt_rl.envs.registration import register_envs as _register_envs
 from spmt_rl.spec import GoalEnvSpec
 
 __version__ = "0.1.0"

@@ -13,7 +13,7 @@ Conventions
 * The *target* ``tau`` (``T`` numbers, :attr:`target_names`) is what a user asks for; its state-space
   image is ``target_state(tau) = target_offset + target_embedding @ tau`` (a state in which the task
   is solved). Its augmented image is the cost's centre.
-* The cost is saturating (``docs/guide/moments.md``) on the augmented state:
+* The cost is the saturating cost of :mod:`spmt_rl.cost` on the augmented state:
   ``c(z) = 1 - exp(-(z - z*)^T W (z - z*) / (2 w^2))`` with ``W = cost_weight`` and ``w = cost_width``.
 * The Gymnasium ``desired_goal`` observation maps to the target linearly:
   ``tau = goal_to_target @ desired_goal``.
@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from spmt_rl._checks import real_array
+from spmt_rl.cost import cost_matrix, saturating
 
 __all__ = ["GoalEnvSpec"]
 
@@ -72,7 +73,7 @@ class GoalEnvSpec:
             box is admissible): called by :meth:`check_target` with a finite, in-range float64 ``(T,)``
             target, it returns ``None`` if the env accepts it, else an error message naming ``target``.
             A module-level function (or a :func:`functools.partial` of one), so that the spec stays
-            picklable; the arm's is :func:`spmt_rl.envs.lynx_arm.tower_goal_rule` (targets are tower goals).
+            picklable (an env whose targets must sit on a stack of blocks checks that here).
         command_names: the state dimensions that hold the last applied control, one per action in
             ``action_names`` order, or ``()`` (none, the default); see the module docstring. They are
             not angles.
@@ -216,11 +217,17 @@ class GoalEnvSpec:
         desired_goal = np.asarray(desired_goal, dtype=np.float64)
         return desired_goal @ self.goal_to_target.T
 
+    @property
+    def cost_matrix(self) -> np.ndarray:
+        """``W / w^2`` `(D + 2A, D + 2A)`, the cost's exponent's weight (:func:`spmt_rl.cost.cost_matrix`)."""
+        return cost_matrix(self.cost_weight, self.cost_width)
+
     def cost(self, state: np.ndarray, target: np.ndarray) -> np.ndarray:
-        """Saturating cost of states for targets (numpy, broadcasting): ``(..., D), (..., T) -> (...)``."""
+        """Saturating cost (:func:`spmt_rl.cost.saturating`) of states for targets (numpy, broadcasting):
+        ``(..., D), (..., T) -> (...)``."""
         diff = self.augment(state) - self.augment(self.target_state(target))
         quad = np.einsum("...i,ij,...j->...", diff, self.cost_weight, diff)
-        return 1.0 - np.exp(-0.5 * quad / self.cost_width**2)
+        return saturating(quad, self.cost_width)
 
     def check_target(self, target) -> np.ndarray:
         """Validate a target; return it as a float64 ``(T,)`` array.

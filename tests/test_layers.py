@@ -1,12 +1,17 @@
 """The package's layers hold: a lower layer never imports a higher one, and envs and agents never
 import each other.
 
-    ground floor   spmt_rl (moments, gp, spec, data, optim, rollout, registration)
+    ground floor   spmt_rl (moments, gp, spec, cost, data, optim, rollout, checker)
     middle         spmt_rl.envs (envs/)      spmt_rl.agents (agents/)
     top            spmt_rl.experiments (experiments/: presets, protocols, reports, the CLI)
 
 Checked twice: statically, over every import statement of every source file (imports inside
-functions included), and dynamically, by importing each layer alone in a fresh interpreter.
+functions included), and dynamically, by importing each layer alone in a fresh interpreter. The one
+exception is the package's ``__init__``, which assembles the package: it registers the shipped envs
+through the light :mod:`spmt_rl.envs.registration` (string entry points, no env module loaded).
+
+The ground floor is independent of every env: no module of it names an env id or an env module, in
+code, strings or docstrings.
 """
 
 import ast
@@ -23,6 +28,10 @@ FOLDERS = {
 }
 #: layer of a subpackage; everything else under spmt_rl is the ground floor
 LAYER = {"spmt_rl.envs": ("envs", 1), "spmt_rl.agents": ("agents", 1), "spmt_rl.experiments": ("experiments", 2)}
+
+
+#: what ``import spmt_rl`` loads beyond the ground floor: the registration of the shipped envs
+ASSEMBLY = {"spmt_rl.envs", "spmt_rl.envs.registration"}
 
 
 def layer_of(module: str) -> tuple[str, int]:
@@ -95,8 +104,56 @@ def test_no_module_imports_a_higher_or_sibling_layer():
     assert {"spmt_rl.gp", "spmt_rl.envs.cartpole", "spmt_rl.agents.spmt_pilco", "spmt_rl.experiments.cli"} <= set(mods)
     bad = []
     for name, path in mods.items():
-        bad += violations(name, imported(name, path.read_text(), path.name == "__init__.py", set(mods)))
+        targets = imported(name, path.read_text(), path.name == "__init__.py", set(mods))
+        if name == "spmt_rl":  # the package's assembly
+            targets -= ASSEMBLY
+        bad += violations(name, targets)
     assert bad == []
+
+
+def env_names() -> set[str]:
+    """The shipped envs' ids and the import names of the env modules."""
+    from spmt_rl.envs.registration import ENVIRONMENTS
+
+    return set(ENVIRONMENTS) | {m for m in modules() if layer_of(m)[0] == "envs"} - {"spmt_rl.envs"}
+
+
+def named_envs(source: str, names: set[str]) -> list[str]:
+    """The env ids and env modules that ``source`` names: in an import, a string or a docstring, or as an
+    attribute path (``spmt_rl.envs.cartpole``) or relative module (``envs.lynx_arm``)."""
+    short = {n.rsplit(".", 1)[-1] for n in names if n.startswith("spmt_rl.envs.")}
+    found = set()
+    for node in ast.walk(ast.parse(source)):
+        texts = []
+        if isinstance(node, ast.Constant) and isinstance(node.value, str):
+            texts.append(node.value)
+        elif isinstance(node, ast.ImportFrom):
+            texts.append(node.module or "")
+            texts += [f"{node.module}.{a.name}" for a in node.names]
+        elif isinstance(node, ast.Import):
+            texts += [a.name for a in node.names]
+        for text in texts:
+            found |= {n for n in names if n in text}
+            found |= {f"envs.{m}" for m in short if f"envs.{m}" in text}
+    return sorted(found)
+
+
+def test_the_env_name_check_catches_an_id_a_module_and_a_docstring():
+    names = env_names()
+    assert {"SPMTCartPole-v0", "SPMTLynxArm-v0", "spmt_rl.envs.cartpole", "spmt_rl.envs.lynx_arm"} <= names
+    assert named_envs('LIMIT = {"SPMTCartPole-v0": 40}\n', names) == ["SPMTCartPole-v0"]
+    assert named_envs("from spmt_rl.envs.lynx_arm import B\n", names) == ["envs.lynx_arm", "spmt_rl.envs.lynx_arm"]
+    assert named_envs('"""See :func:`spmt_rl.envs.cartpole.tip_position`."""\n', names) == [
+        "envs.cartpole", "spmt_rl.envs.cartpole"]
+    assert named_envs('"""A goal-conditioned env, for example a cart-pole."""\nx = "SPMTPendulum-v0"\n', names) == []
+
+
+def test_the_ground_floor_names_no_env():
+    names = env_names()
+    bad = {name: found for name, path in modules().items()
+           if layer_of(name)[0] == "ground" and name != "spmt_rl"
+           for found in [named_envs(path.read_text(), names)] if found}
+    assert bad == {}
 
 
 @pytest.mark.parametrize("layer", ["ground", "envs", "agents"])
@@ -109,5 +166,5 @@ def test_each_layer_imports_alone(layer):
     )
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout.split()
     rank = dict(LAYER.values()).get(layer, 0)
-    loaded = {layer_of(m) for m in out}
+    loaded = {layer_of(m) for m in out if m not in ASSEMBLY}
     assert all(r < rank or n == layer for n, r in loaded), sorted(m for m in out if layer_of(m)[0] != layer)

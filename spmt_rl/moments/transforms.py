@@ -299,7 +299,9 @@ def trig_moments(mean: Tensor, cov: Tensor, idx: Index, scale: float | Tensor | 
 
 def saturating_cost(mean: Tensor, cov: Tensor, target: Tensor, weight: Tensor, *, solved_cross: bool = False,
                     validate: bool = True) -> tuple[Tensor, Tensor, Tensor]:
-    """Moments of the saturating cost ``c = 1 - exp(-1/2 (x - z)^T W (x - z))``, ``x ~ N(mean, cov)`` (§4).
+    """Moments of the saturating cost ``c = 1 - exp(-1/2 (x - z)^T W (x - z))``, ``x ~ N(mean, cov)`` (§4):
+    the package's one cost (:func:`spmt_rl.cost.saturating`) with its width folded into ``W``
+    (:func:`spmt_rl.cost.cost_matrix`).
 
     Uses LU solves with ``I + S W`` (its eigenvalues are ``>= 1`` for PSD ``S``, ``W``), so singular
     ``S`` and rank-deficient ``W`` are fine.
