@@ -257,13 +257,13 @@ def restore_agent(agent, state: dict[str, Any]) -> None:
             agent.model.load_state_dict(state["model"])
         except (KeyError, RuntimeError, TypeError) as e:
             raise ValueError(f"the checkpoint's GP model does not load: {e}") from None
-    _load_policy(agent.policy, state["policy"], "policy", agent.device)
+    _load_policy(agent.policy, state["policy"], "policy")
     beam = _as_list(state.get("beam", []), "beam")  # format 2 checkpoints before the beam have none
     if len(beam) > len(agent.beam):
         raise ValueError(f"the checkpoint holds {len(beam)} beam policies, the configuration at most {len(agent.beam)}")
     agent.beam = agent.beam[: len(beam)]
     for i, (member, pol) in enumerate(zip(agent.beam, beam, strict=True)):
-        _load_policy(member, pol, f"beam policy {i}", agent.device)
+        _load_policy(member, pol, f"beam policy {i}")
     saved = state.get("device", "cpu")
     if saved != agent.device.type:
         raise ValueError(f"the checkpoint's random generator is a {saved} one, the agent's a {agent.device.type} one: "
@@ -278,21 +278,12 @@ def restore_agent(agent, state: dict[str, Any]) -> None:
         raise ValueError("the checkpoint's history holds entries that are not records")
 
 
-def _load_policy(policy, pol, name: str, device) -> None:
+def _load_policy(policy, pol, name: str) -> None:
     """Load a checkpoint's policy tensors ``pol`` into ``policy``, checked (shapes, NaN/inf)."""
-    from .policies import RBFPolicy
-
     if not isinstance(pol, dict):
         raise ValueError(f"the checkpoint's {name} is not a dictionary of tensors")
     _check_finite(name, pol)
-    if isinstance(policy, RBFPolicy):  # the number of centres comes from the checkpoint
-        P, F = policy.input_dim, policy.output_dim
-        c, t = pol.get("centres"), pol.get("targets")
-        if c is None or t is None or c.ndim != 2 or c.shape[1] != P or tuple(t.shape) != (c.shape[0], F):
-            raise ValueError(f"the checkpoint's RBF {name} needs centres (K, {P}) and targets (K, {F}), got "
-                             f"{None if c is None else tuple(c.shape)} and {None if t is None else tuple(t.shape)}")
-        policy.centres.data = torch.zeros_like(c, device=device)
-        policy.targets.data = torch.zeros_like(t, device=device)
+    policy.fit_state(pol, name)  # e.g. the RBF policy's number of centres comes from the checkpoint
     expected = {k: tuple(v.shape) for k, v in policy.state_dict().items()}
     got = {k: tuple(v.shape) for k, v in pol.items() if isinstance(v, torch.Tensor)}
     if got != expected:

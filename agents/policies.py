@@ -11,7 +11,9 @@ already). For the cart-pole that is
 ``(x, x_dot, theta_dot, sin t, cos t, dx, dx_dot, dtheta_dot, sin dt, cos dt)`` with ``d. = tau. - x.``.
 
 Three policies: :class:`RBFPolicy` (PILCO's ``conGP``), :class:`AffinePolicy` (the paper's section 5.2)
-and :class:`FeedbackPolicy` (linear feedback on the cost's residual, with no offset).
+and :class:`FeedbackPolicy` (linear feedback on the cost's residual, with no offset). Each is named once,
+in :data:`POLICY_ALIASES`; :func:`register_policy` adds a class of one's own under a name of its own, and
+the agent's ``policy=`` setting takes any registered name.
 
 Each policy gives its pre-squash output's moments for a Gaussian input (the ``(M, V, S^{-1}C)``
 contract of :mod:`spmt_rl.moments`), and its deterministic value for real rollouts; the squash is
@@ -31,8 +33,8 @@ from spmt_rl.moments import affine_moments, gp_moments_prepared, prepare_gp
 from spmt_rl.moments.transforms import sat_core, sin_core
 from spmt_rl.spec import GoalEnvSpec
 
-__all__ = ["AffinePolicy", "FeedbackPolicy", "Policy", "PolicyFeatures", "RBFPolicy", "check_feedback",
-           "check_increment", "cost_residual_map", "make_policy"]
+__all__ = ["POLICY_ALIASES", "AffinePolicy", "FeedbackPolicy", "Policy", "PolicyFeatures", "RBFPolicy",
+           "check_feedback", "check_increment", "cost_residual_map", "make_policy", "policy_class", "register_policy"]
 
 _DT = torch.float64
 
@@ -104,7 +106,15 @@ class Policy(nn.Module):
     for every target, so it can extrapolate past the training targets. The sum is linear,
     so the moment matching stays exact; the env clips ``u`` to ``[-u_max, u_max]`` and :meth:`act` does the
     same, which the prediction does not know (it matters only where the command leaves the action range).
+
+    A subclass implements :meth:`pre_squash` and :meth:`moments_fn`; :meth:`build` (how the agent makes a
+    new one), :meth:`check_spec` (where it cannot act) and :meth:`fit_state` (a checkpoint's sizes) have
+    defaults. :func:`register_policy` names it for the agent.
     """
+
+    #: whether two new policies of this class differ (random parameters); the agent's beam of policies
+    #: needs that, since members that start alike stay alike
+    random_start: bool = False
 
     def __init__(self, features: PolicyFeatures, *, squash: str = "sin", increment: float | None = None,
                  device=None):
@@ -118,6 +128,22 @@ class Policy(nn.Module):
         self.input_dim, self.output_dim = features.dim, spec.action_dim
         self.increment = check_increment(increment, spec)
         self.command_dims = tuple(spec.command_dims)
+
+    @classmethod
+    def build(cls, features: PolicyFeatures, *, num_basis: int, centre_samples: Tensor,
+              generator: torch.Generator | None, squash: str, increment: float | None, device) -> Policy:
+        """A new policy for the agent: ``centre_samples`` `(>= num_basis, P)` are policy inputs at states drawn
+        from the start distribution (for policies that place something there, the RBF's centres); the
+        default ignores them and ``num_basis``."""
+        return cls(features, generator=generator, squash=squash, increment=increment, device=device)
+
+    @classmethod
+    def check_spec(cls, spec: GoalEnvSpec) -> None:
+        """``ValueError`` where this policy cannot act on ``spec`` (called when an agent is configured)."""
+
+    def fit_state(self, state: dict[str, Tensor], name: str) -> None:
+        """Resize to a checkpoint's tensors ``state`` before they are loaded (default: nothing; the RBF
+        policy takes its number of centres from them). ``ValueError`` naming ``name`` where they cannot fit."""
 
     @property
     def output_scale(self) -> Tensor:
@@ -219,6 +245,10 @@ class FeedbackPolicy(Policy):
     Needs a state without angles (:func:`check_feedback`).
     """
 
+    @classmethod
+    def check_spec(cls, spec: GoalEnvSpec) -> None:
+        check_feedback(spec)
+
     def __init__(self, features: PolicyFeatures, *, init_scale: float = 0.0, generator=None, squash: str = "sin",
                  increment: float | None = None, device=None):
         super().__init__(features, squash=squash, increment=increment, device=device)
@@ -252,6 +282,8 @@ class RBFPolicy(Policy):
     the parameters; signal variance 1 and ``n^2 = 1e-4`` (``n = 0.01``) as in PILCO. The lengthscales
     are constrained positive the GPyTorch way (``raw_lengthscale`` + ``Positive()`` + property).
     """
+
+    random_start = True
 
     def __init__(
         self,
@@ -292,6 +324,29 @@ class RBFPolicy(Policy):
     def num_basis(self) -> int:
         return self.centres.shape[0]
 
+    @classmethod
+    def build(cls, features, *, num_basis, centre_samples, generator, squash, increment, device) -> RBFPolicy:
+        """``num_basis`` centres drawn from ``centre_samples`` (on their device), lengthscales 0.7 on the
+        sin/cos inputs and 1 elsewhere."""
+        if centre_samples is None or centre_samples.shape[0] < num_basis:
+            raise ValueError(f"the RBF policy needs at least num_basis = {num_basis} centre samples")
+        dev = centre_samples.device
+        idx = torch.randperm(centre_samples.shape[0], generator=generator, device=dev)[:num_basis]
+        names = features.names
+        ell = torch.tensor([0.7 if n.startswith(("sin(", "cos(", "d_sin(", "d_cos(")) else 1.0 for n in names],
+                           dtype=_DT, device=dev)  # fmt: skip
+        return cls(features, centre_samples[idx], lengthscale=ell, generator=generator, squash=squash,
+                   increment=increment)
+
+    def fit_state(self, state, name):
+        P, F = self.input_dim, self.output_dim
+        c, t = state.get("centres"), state.get("targets")
+        if c is None or t is None or c.ndim != 2 or c.shape[1] != P or tuple(t.shape) != (c.shape[0], F):
+            raise ValueError(f"the checkpoint's RBF {name} needs centres (K, {P}) and targets (K, {F}), got "
+                             f"{None if c is None else tuple(c.shape)} and {None if t is None else tuple(t.shape)}")
+        self.centres.data = torch.zeros_like(c, device=self.centres.device)
+        self.targets.data = torch.zeros_like(t, device=self.targets.device)
+
     def _beta(self, ell: Tensor) -> Tensor:
         c = self.centres / ell
         d2 = (c[:, None] - c[None]).square().sum(-1)
@@ -313,25 +368,41 @@ class RBFPolicy(Policy):
         return lambda mean, cov: gp_moments_prepared(mean, cov, gp, solved_cross=True)
 
 
+#: the one place a policy is named: name -> class (the agent's ``policy=`` setting)
+POLICY_ALIASES: dict[str, type[Policy]] = {"rbf": RBFPolicy, "affine": AffinePolicy, "feedback": FeedbackPolicy}
+
+
+def register_policy(name: str, cls: type[Policy]) -> None:
+    """Name a policy class of one's own for the agent (``SPMTPILCO(env, ..., policy=name)``).
+
+    Raises:
+        TypeError: ``cls`` is not a :class:`Policy` subclass.
+        ValueError: ``name`` is not a non-empty string, or names another class already.
+    """
+    if not (isinstance(cls, type) and issubclass(cls, Policy)):
+        raise TypeError(f"a policy class must subclass spmt_rl.agents.policies.Policy, got {cls!r}")
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"a policy name must be a non-empty string, got {name!r}")
+    if POLICY_ALIASES.get(name, cls) is not cls:
+        raise ValueError(f"the policy name {name!r} is taken by {POLICY_ALIASES[name].__name__}")
+    POLICY_ALIASES[name] = cls
+
+
+def policy_class(name: str) -> type[Policy]:
+    """The policy class registered as ``name``; ``ValueError`` naming the choices for an unknown one."""
+    try:
+        return POLICY_ALIASES[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown policy {name!r}; choose one of {tuple(POLICY_ALIASES)}") from None
+
+
 def make_policy(
     kind: str, features: PolicyFeatures, *, num_basis: int = 100, centre_samples: Tensor | None = None,
     generator: torch.Generator | None = None, squash: str = "sin", increment: float | None = None, device=None,
 ) -> Policy:  # fmt: skip
-    """A policy by name: ``"rbf"`` (``num_basis`` centres from ``centre_samples (>= K, P)``, on their device),
-    ``"affine"`` or ``"feedback"`` (:class:`FeedbackPolicy`; both on ``device``), with the squash ``"sin"`` or
-    ``"sat"``, setting the control or, with ``increment``, moving the last command (:class:`Policy`)."""
-    if kind == "affine":
-        return AffinePolicy(features, generator=generator, squash=squash, increment=increment, device=device)
-    if kind == "feedback":
-        return FeedbackPolicy(features, generator=generator, squash=squash, increment=increment, device=device)
-    if kind == "rbf":
-        if centre_samples is None or centre_samples.shape[0] < num_basis:
-            raise ValueError(f"the RBF policy needs at least num_basis = {num_basis} centre samples")
-        dev = centre_samples.device
-        idx = torch.randperm(centre_samples.shape[0], generator=generator, device=dev)[:num_basis]
-        names = features.names
-        ell = torch.tensor([0.7 if n.startswith(("sin(", "cos(", "d_sin(", "d_cos(")) else 1.0 for n in names],
-                           dtype=_DT, device=dev)  # fmt: skip
-        return RBFPolicy(features, centre_samples[idx], lengthscale=ell, generator=generator, squash=squash,
-                         increment=increment)
-    raise ValueError(f"unknown policy {kind!r}; choose 'rbf', 'affine' or 'feedback'")
+    """A new policy of the class registered as ``kind`` (:data:`POLICY_ALIASES`), through its
+    :meth:`Policy.build`: for ``"rbf"``, ``num_basis`` centres from ``centre_samples (>= K, P)``, on their
+    device; the others on ``device``. With the squash ``"sin"`` or ``"sat"``, setting the control or, with
+    ``increment``, moving the last command (:class:`Policy`)."""
+    return policy_class(kind).build(features, num_basis=num_basis, centre_samples=centre_samples,
+                                    generator=generator, squash=squash, increment=increment, device=device)

@@ -19,8 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from spmt_rl.agents import SPMTPILCO
-from spmt_rl.agents.spmt_pilco import check_config
+from spmt_rl.agents import SPMTPILCO, check_config
 
 from .presets import PRESETS, Preset, make_env
 

@@ -21,7 +21,7 @@ def small_agent():
     Defaults: targets -0.5, 0, 0.5, ``Xi`` = :data:`helpers.XI`, horizon 8, 10 basis functions, 2 L-BFGS
     iterations per policy search, 20 per GP fit, seed 0, no progress bars.
     """
-    from spmt_rl.agents.spmt_pilco import SPMTPILCO
+    from spmt_rl.agents import SPMTPILCO
 
     def make(log_dir=None, **kw):
         env = gym.make("SPMTCartPole-v0")

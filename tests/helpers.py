@@ -5,7 +5,7 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 
-from spmt_rl.agents.spmt_pilco import AgentConfig
+from spmt_rl.agents import AgentConfig
 from spmt_rl.envs import lynx_kinematics as kin
 from spmt_rl.envs.cartpole import SPMTCartPoleEnv
 from spmt_rl.experiments.presets import PRESETS

@@ -17,13 +17,14 @@ from spmt_rl.experiments.cli import main
 XI = np.diag([0.01, 0, 0, 0])
 NAN_XI = np.full((4, 4), np.nan)
 
-# (settings, exception, message fragment)
+# (settings, exception, message fragment): TypeError for a value of the wrong type (a count that is no
+# integer, a number given as a string or a bool), ValueError for one out of range
 CONFIG_CASES = [
     (dict(horizon=0), ValueError, "horizon"),
     (dict(horizon=-5), ValueError, "horizon"),
-    (dict(horizon=2.7), ValueError, "horizon"),
+    (dict(horizon=2.7), TypeError, "horizon"),
     (dict(horizon=100), ValueError, "exceeds the env's time limit"),
-    (dict(horizon=True), ValueError, "horizon"),
+    (dict(horizon=True), TypeError, "horizon"),
     (dict(num_basis=0), ValueError, "num_basis"),
     (dict(num_basis=-3), ValueError, "num_basis"),
     (dict(policy_iters=0), ValueError, "policy_iters"),
@@ -39,8 +40,8 @@ CONFIG_CASES = [
     (dict(target_cov=-np.eye(4)), ValueError, "target_cov"),
     (dict(target_cov="abc"), ValueError, "target_cov"),
     (dict(seed=-1), ValueError, "seed"),
-    (dict(seed=1.5), ValueError, "seed"),
-    (dict(seed=True), ValueError, "seed"),
+    (dict(seed=1.5), TypeError, "seed"),
+    (dict(seed=True), TypeError, "seed"),
     (dict(policy="mlp"), ValueError, "policy"),
     (dict(squash="tanh"), ValueError, "squash"),
     (dict(policy_increment=0.0), ValueError, "policy_increment"),
@@ -49,8 +50,8 @@ CONFIG_CASES = [
     (dict(policy_increment=0.5), ValueError, "command_names"),  # the cart-pole's state holds no command
     (dict(target_selection="best"), ValueError, "target_selection"),
     (dict(target_curriculum=-1), ValueError, "target_curriculum"),
-    (dict(target_curriculum=1.5), ValueError, "target_curriculum"),
-    (dict(target_curriculum=True), ValueError, "target_curriculum"),
+    (dict(target_curriculum=1.5), TypeError, "target_curriculum"),
+    (dict(target_curriculum=True), TypeError, "target_curriculum"),
     (dict(target_proposal="auto"), ValueError, "target_proposal"),
     (dict(target_proposal="worst_predicted", proposal_candidates=1), ValueError, "proposal_candidates"),
     (dict(target_proposal="worst_predicted", proposal_candidates=0), ValueError, "proposal_candidates"),
@@ -58,25 +59,25 @@ CONFIG_CASES = [
     (dict(max_training_targets=0), ValueError, "max_training_targets"),
     (dict(target_proposal="worst_predicted", proposal_margin=-0.1), ValueError, "proposal_margin"),
     (dict(target_proposal="worst_predicted", proposal_margin=float("inf")), ValueError, "proposal_margin"),
-    (dict(target_proposal="worst_predicted", proposal_margin="0.05"), ValueError, "proposal_margin"),
+    (dict(target_proposal="worst_predicted", proposal_margin="0.05"), TypeError, "proposal_margin"),
     (dict(target_proposal="worst_predicted", proposal_start_cost=-1.0), ValueError, "proposal_start_cost"),
     (dict(target_proposal="worst_predicted", proposal_start_cost=float("nan")), ValueError, "proposal_start_cost"),
     (dict(policy_restarts=-1), ValueError, "policy_restarts"),
     (dict(restart_noise=-0.1), ValueError, "restart_noise"),
     (dict(restart_noise=float("nan")), ValueError, "restart_noise"),
-    (dict(policy_restarts=1.5), ValueError, "policy_restarts"),
-    (dict(policy_restarts=True), ValueError, "policy_restarts"),
-    (dict(restart_noise="0.1"), ValueError, "restart_noise"),
-    (dict(restart_noise=True), ValueError, "restart_noise"),
+    (dict(policy_restarts=1.5), TypeError, "policy_restarts"),
+    (dict(policy_restarts=True), TypeError, "policy_restarts"),
+    (dict(restart_noise="0.1"), TypeError, "restart_noise"),
+    (dict(restart_noise=True), TypeError, "restart_noise"),
     (dict(restart_trials=-1), ValueError, "restart_trials"),
-    (dict(restart_trials=2.5), ValueError, "restart_trials"),
-    (dict(restart_trials=False), ValueError, "restart_trials"),
+    (dict(restart_trials=2.5), TypeError, "restart_trials"),
+    (dict(restart_trials=False), TypeError, "restart_trials"),
     (dict(policy_stall_rtol=-1e-4), ValueError, "policy_stall_rtol"),
     (dict(policy_stall_rtol=float("nan")), ValueError, "policy_stall_rtol"),
-    (dict(policy_stall_rtol="1e-4"), ValueError, "policy_stall_rtol"),
+    (dict(policy_stall_rtol="1e-4"), TypeError, "policy_stall_rtol"),
     (dict(policy_stall_iters=0), ValueError, "policy_stall_iters"),
-    (dict(compile="yes"), ValueError, "compile"),
-    (dict(compile=1), ValueError, "compile"),
+    (dict(compile="yes"), TypeError, "compile"),
+    (dict(compile=1), TypeError, "compile"),
     (dict(training_targets=[]), ValueError, "training_targets"),
     (dict(training_targets=[2.0]), ValueError, r"training_targets\[0\]"),
     (dict(training_targets=[0.0, 1.7]), ValueError, r"training_targets\[1\]"),
@@ -112,9 +113,10 @@ def agent():
     return make().learn(2)
 
 
-@pytest.mark.parametrize("n", [-1, 0, 2.5, "3", True])
-def test_learn_needs_a_positive_whole_number_of_trials(agent, n):
-    with pytest.raises(ValueError, match="n_trials"):
+@pytest.mark.parametrize("n, err", [(-1, ValueError), (0, ValueError), (2.5, TypeError), ("3", TypeError),
+                                    (True, TypeError)])
+def test_learn_needs_a_positive_whole_number_of_trials(agent, n, err):
+    with pytest.raises(err, match="n_trials"):
         agent.learn(n)
 
 

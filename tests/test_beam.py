@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from spmt_rl.agents.spmt_pilco import SPMTPILCO
+from spmt_rl.agents import SPMTPILCO
 
 
 def _params(policy):
@@ -52,14 +52,14 @@ def test_beam_run_resumes_exactly(small_agent, tmp_path):
         assert torch.equal(p1, p2)
 
 
-@pytest.mark.parametrize("kw, match", [
-    (dict(beam_size=2), "go together"),
-    (dict(beam_trials=2), "go together"),
-    (dict(beam_size=0, beam_trials=1), "beam_size must be a positive integer"),
-    (dict(beam_size=2, beam_trials=-1), "go together"),
-    (dict(beam_size=2, beam_trials=True), "go together"),
-    (dict(beam_size=2, beam_trials=1, policy="affine"), "needs the RBF policy"),
+@pytest.mark.parametrize("kw, err, match", [
+    (dict(beam_size=2), ValueError, "go together"),
+    (dict(beam_trials=2), ValueError, "go together"),
+    (dict(beam_size=0, beam_trials=1), ValueError, "beam_size must be a positive integer"),
+    (dict(beam_size=2, beam_trials=-1), ValueError, "beam_trials must be a non-negative integer"),
+    (dict(beam_size=2, beam_trials=True), TypeError, "beam_trials must be a non-negative integer"),
+    (dict(beam_size=2, beam_trials=1, policy="affine"), ValueError, "starts at random, such as the RBF policy"),
 ])  # fmt: skip
-def test_bad_beams_raise(small_agent, kw, match):
-    with pytest.raises(ValueError, match=match):
+def test_bad_beams_raise(small_agent, kw, err, match):
+    with pytest.raises(err, match=match):
         small_agent(**kw)

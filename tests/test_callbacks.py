@@ -3,9 +3,9 @@ order of the events."""
 
 import pytest
 
+from spmt_rl.agents import AgentConfig
 from spmt_rl.agents.callbacks import log_trial
 from spmt_rl.agents.checkpoint import read_checkpoint
-from spmt_rl.agents.spmt_pilco import AgentConfig
 
 
 def test_tensorboard_tags_are_written(learned):

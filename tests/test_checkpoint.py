@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from spmt_rl.agents import checkpoint
+from spmt_rl.agents import SPMTPILCO, AgentConfig, checkpoint
 from spmt_rl.agents.checkpoint import (
     CHECKPOINT_FORMAT,
     LOCK_NAME,
@@ -22,7 +22,6 @@ from spmt_rl.agents.checkpoint import (
     read_state,
     write_state,
 )
-from spmt_rl.agents.spmt_pilco import SPMTPILCO, AgentConfig
 
 
 def test_save_load_round_trip_gives_identical_predictions(learned, tmp_path):

@@ -7,7 +7,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from spmt_rl.agents.spmt_pilco import SPMTPILCO
+from spmt_rl.agents import SPMTPILCO
 from spmt_rl.experiments import presets, runs
 from spmt_rl.experiments.cli import main, report
 

@@ -12,7 +12,8 @@ from spmt_rl.spec import GoalEnvSpec
 
 
 def test_saturating_values():
-    np.testing.assert_allclose(saturating([0.0, 0.25, 1.0], 0.5), 1 - np.exp(-0.5 * np.array([0, 1.0, 4.0])), rtol=1e-15)
+    expected = 1 - np.exp(-0.5 * np.array([0, 1.0, 4.0]))
+    np.testing.assert_allclose(saturating([0.0, 0.25, 1.0], 0.5), expected, rtol=1e-15)
     assert saturating(np.inf, 1.0) == 1.0
     np.testing.assert_array_equal(cost_matrix(np.eye(2), 0.5), 4 * np.eye(2))
 

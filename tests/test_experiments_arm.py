@@ -8,7 +8,7 @@ import pytest
 import torch
 from helpers import ScriptedPlacer
 
-from spmt_rl.agents.spmt_pilco import SPMTPILCO
+from spmt_rl.agents import SPMTPILCO
 from spmt_rl.envs.lynx_kinematics import BLOCK_SIZE
 from spmt_rl.experiments.arm import affine_extrapolation, block_of, evaluate_arm, tower_test
 from spmt_rl.experiments.presets import TEST_BLOCKS, TRAIN_BLOCKS, block_goal

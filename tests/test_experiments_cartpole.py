@@ -133,7 +133,7 @@ def test_nearest_controller_policy_needs_single_target_agents():
 
 
 def test_agent_policy_matches_agent_act():
-    from spmt_rl.agents.spmt_pilco import SPMTPILCO
+    from spmt_rl.agents import SPMTPILCO
 
     agent = SPMTPILCO(gym.make("SPMTCartPole-v0"), [-0.5, 0.5], num_basis=5, progress=False, seed=3)
     rng = np.random.default_rng(0)

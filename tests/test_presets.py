@@ -6,7 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from spmt_rl.agents.spmt_pilco import SPMTPILCO, AgentConfig
+from spmt_rl.agents import SPMTPILCO, AgentConfig
 from spmt_rl.envs.lynx_kinematics import BLOCK_SIZE
 from spmt_rl.experiments.presets import PRESETS, TEST_BLOCKS, TOWER_XY, TRAIN_BLOCKS, block_goal, make_env
 

@@ -13,7 +13,9 @@ import pytest
 import torch
 from helpers import DT
 
-from spmt_rl.agents.spmt_pilco import FALLBACK_INDUCING_JITTER, SPMTPILCO, _check_definite
+from spmt_rl.agents import SPMTPILCO
+from spmt_rl.agents.model_health import FALLBACK_INDUCING_JITTER, check_definite
+from spmt_rl.agents.search import optimize_policy
 
 
 @pytest.fixture
@@ -26,7 +28,7 @@ def sparse_agent(small_agent, tmp_path):
 
 def _fail_without_jitter(monkeypatch, always=False):
     """Make every propagation raise a LinAlgError while the model has no inducing jitter (or always)."""
-    original = SPMTPILCO._propagator
+    original = SPMTPILCO.propagator
     calls = {"failed": 0}
 
     def propagator(self, compile=False):
@@ -40,7 +42,7 @@ def _fail_without_jitter(monkeypatch, always=False):
 
         return broken
 
-    monkeypatch.setattr(SPMTPILCO, "_propagator", propagator)
+    monkeypatch.setattr(SPMTPILCO, "propagator", propagator)
     return calls
 
 
@@ -87,7 +89,7 @@ def test_a_full_gp_is_left_alone_and_the_error_raised(learned, monkeypatch):
 def test_a_search_that_cannot_evaluate_its_start_is_repeated_with_the_jitter(sparse_agent, monkeypatch):
     start = _params(sparse_agent)
     sparse_agent.model.inducing_jitter = FALLBACK_INDUCING_JITTER
-    expected = sparse_agent.optimize_policy(max_iter=2)
+    expected = optimize_policy(sparse_agent, max_iter=2)
     expected_params = _params(sparse_agent)
     with torch.no_grad():
         for p, v in zip(sparse_agent.policy.parameters(), start, strict=True):
@@ -95,7 +97,7 @@ def test_a_search_that_cannot_evaluate_its_start_is_repeated_with_the_jitter(spa
     sparse_agent.model.inducing_jitter = 0.0
     _fail_without_jitter(monkeypatch)
     with pytest.warns(RuntimeWarning) as record:
-        got = sparse_agent.optimize_policy(max_iter=2)
+        got = optimize_policy(sparse_agent, max_iter=2)
     messages = [str(w.message) for w in record]
     assert any("policy search stopped early: linear algebra failed" in m for m in messages)
     assert any(m.startswith("the starting point of the policy search failed under the sparse GP") for m in messages)
@@ -130,15 +132,15 @@ def test_indefinite_predicted_covariances_are_measured_and_reported():
     eig = np.linalg.eigvalsh(psd)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        got = _check_definite(psd, trial=7)
+        got = check_definite(psd, trial=7)
         assert got == pytest.approx((eig[..., 0] / eig[..., -1]).min(), rel=1e-12)
-        assert _check_definite(np.zeros((2, 4, 4)), trial=7) == 0.0  # a deterministic state
-        assert _check_definite(np.diag([1.0, -1e-10]), trial=7) == pytest.approx(-1e-10)  # round-off: quiet
+        assert check_definite(np.zeros((2, 4, 4)), trial=7) == 0.0  # a deterministic state
+        assert check_definite(np.diag([1.0, -1e-10]), trial=7) == pytest.approx(-1e-10)  # round-off: quiet
     bad = psd.copy()
     bad[1, 2] = np.diag([192.0, 1.0, 1.0, -0.0067])  # as seen under a sparse GP with a singular K_mm
     with pytest.warns(RuntimeWarning, match=r"trial 7: a predicted state covariance is indefinite \(smallest "
                                             r"eigenvalue -3\.5e-05 times its largest\)"):
-        assert _check_definite(bad, trial=7) == pytest.approx(-0.0067 / 192)
+        assert check_definite(bad, trial=7) == pytest.approx(-0.0067 / 192)
 
 
 def test_every_policy_trial_records_how_definite_its_prediction_is(learned):

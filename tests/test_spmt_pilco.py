@@ -8,7 +8,9 @@ import pytest
 import torch
 from helpers import DT, SPEC, XI
 
-from spmt_rl.agents.spmt_pilco import SPMTPILCO, AgentConfig
+from spmt_rl.agents import SPMTPILCO, AgentConfig
+from spmt_rl.agents.search import optimize_policy, search_policy
+from spmt_rl.agents.targets import select_target, target_utilities
 
 
 def test_learn_collects_data_and_history(learned):
@@ -34,14 +36,14 @@ def test_last_prediction_is_the_rollout_targets_prediction(learned):
 def test_target_selection_strategies(learned, small_agent):
     agent, _ = learned
     covs = agent.predict_trajectory(agent.training_targets)["state_cov"]
-    u = agent.target_utilities(covs)
+    u = target_utilities(covs)
     np.testing.assert_allclose(u, np.linalg.det(covs[:, 1:]).sum(-1))
     counts = np.zeros(3)
     for _ in range(3000):
-        counts[agent.select_target(0, covs)[0]] += 1
+        counts[select_target("utility", 0, covs, agent.np_rng)[0]] += 1
     np.testing.assert_allclose(counts / 3000, u / u.sum(), atol=0.04)
-    rr = small_agent(target_selection="round_robin")
-    assert [rr.select_target(t)[0] for t in range(4)] == [0, 1, 2, 0]
+    assert [select_target("round_robin", t, covs, agent.np_rng)[0] for t in range(4)] == [0, 1, 2, 0]
+    assert small_agent(target_selection="round_robin").config.target_selection == "round_robin"
 
 
 def test_restarts_keep_the_best_search(learned):
@@ -51,7 +53,7 @@ def test_restarts_keep_the_best_search(learned):
     saved = agent.config.policy_restarts, agent.config.restart_noise, agent.config.policy_iters
     agent.config.policy_restarts, agent.config.restart_noise, agent.config.policy_iters = 2, 0.3, 3
     try:
-        out = agent.search_policy()
+        out = search_policy(agent)
         objs = out["restart_objectives"]
         assert len(objs) == 3 and out["objective"] == min(objs)
         with torch.no_grad():
@@ -96,7 +98,7 @@ def test_non_finite_objective_restores_parameters(learned, monkeypatch):
 
     monkeypatch.setattr(SPMTPILCO, "objective", flaky)
     with pytest.warns(RuntimeWarning, match="non-finite"):
-        agent.optimize_policy(max_iter=3)
+        optimize_policy(agent, max_iter=3)
     for p, q in zip(agent.policy.parameters(), before, strict=True):
         torch.testing.assert_close(p.detach(), q)
 
@@ -117,7 +119,7 @@ def test_failed_factorisation_in_search_restores_parameters(learned, monkeypatch
 
     monkeypatch.setattr(SPMTPILCO, "objective", breaking)
     with pytest.warns(RuntimeWarning, match="linear algebra failed"):
-        out = agent.optimize_policy(max_iter=3)
+        out = optimize_policy(agent, max_iter=3)
     assert out["evaluations"] == 2
     for p, q in zip(agent.policy.parameters(), before, strict=True):
         torch.testing.assert_close(p.detach(), q)

@@ -6,7 +6,7 @@ import pytest
 import torch
 from helpers import SPEC
 
-from spmt_rl.agents.spmt_pilco import target_rings
+from spmt_rl.agents.targets import target_rings
 
 FIVE = [-1.0, -0.5, 0.0, 0.5, 1.0]
 

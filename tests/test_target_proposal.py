@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from helpers import SPEC
 
-from spmt_rl.agents.spmt_pilco import SPMTPILCO, proposal_grid
+from spmt_rl.agents import SPMTPILCO
+from spmt_rl.agents.targets import proposal_grid
 
 
 def test_the_grid_spans_the_env_target_range():

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from spmt_rl.agents.spmt_pilco import SPMTPILCO
+from spmt_rl.agents import SPMTPILCO
 from spmt_rl.agents.workers import ObjectiveWorkers, chunks
 
 
@@ -41,7 +41,7 @@ def fitted(small_agent):
 def test_split_objective_is_the_chunked_sum_bit_for_bit_and_the_objective_to_rounding(fitted, compile):
     """Also with the compiled step: the workers compile the same code for their chunks as this process."""
     agent = fitted
-    prop = agent._propagator(compile=compile)
+    prop = agent.propagator(compile=compile)
     params = [p for p in agent.policy.parameters() if p.requires_grad]
     targets = agent.target_states
     one, g_one = _objective_and_grad(lambda: agent.objective(prop)[0], params)
@@ -72,7 +72,7 @@ def test_split_objective_is_the_chunked_sum_bit_for_bit_and_the_objective_to_rou
 
 def test_a_worker_error_comes_back_with_its_type_and_the_worker_traceback(fitted):
     agent = fitted
-    prop = agent._propagator()
+    prop = agent.propagator()
     params = [p for p in agent.policy.parameters() if p.requires_grad]
     with ObjectiveWorkers(2, 1) as workers:
         workers.setup(prop, agent.spec.start_mean, agent.spec.start_cov, agent.target_states)
@@ -86,7 +86,7 @@ def test_a_worker_error_comes_back_with_its_type_and_the_worker_traceback(fitted
 
 def test_a_dead_worker_is_a_clear_error(fitted):
     agent = fitted
-    prop = agent._propagator()
+    prop = agent.propagator()
     params = [p for p in agent.policy.parameters() if p.requires_grad]
     workers = ObjectiveWorkers(2, 1)
     try:
@@ -115,7 +115,7 @@ def test_learn_with_two_workers_is_reproducible_and_resumes_exactly(small_agent,
             np.testing.assert_array_equal(r1[k], r2[k])
     for p, q in zip(a.policy.parameters(), b.policy.parameters(), strict=True):
         torch.testing.assert_close(p, q, rtol=0, atol=0)
-    assert a._workers is None  # the workers ended with learn()
+    assert a.workers is None  # the workers ended with learn()
 
 
 @pytest.mark.parametrize("bad", [0, -1, 1.5, True])
@@ -130,7 +130,7 @@ def test_a_failure_in_the_agents_own_chunk_leaves_the_workers_in_step(fitted, mo
     import spmt_rl.agents.workers as W
 
     agent = fitted
-    prop = agent._propagator()
+    prop = agent.propagator()
     params = [p for p in agent.policy.parameters() if p.requires_grad]
     with ObjectiveWorkers(2, 1) as workers:
         workers.setup(prop, agent.spec.start_mean, agent.spec.start_cov, agent.target_states)
