@@ -1,0 +1,172 @@
+"""The goal-conditioned protocol for any env: cost per step and success at training and test targets.
+
+An env with no protocol of its own is tested by this one (:mod:`~spmt_rl.experiments.protocols`). It
+needs nothing beyond the env contract (``docs/guide/new-task.md``): a ``GoalEnvSpec``, the target
+reset option and ``info["cost"]``.
+
+* **Targets.** The training targets, and ``test_targets`` targets drawn uniformly from the env's
+  target range (those its ``target_rule`` admits) with a generator of their own, seeded apart from
+  the rollouts and from training. ``results.json`` lists both sets and says which is which.
+* **Per target**: ``rollouts`` rollouts of the agent's horizon, each reset with its own seed drawn from
+  the evaluation seed; the mean cost per step (``info["cost"]`` after each step) with its 95 %
+  standard error, the mean over the last fifth of the steps, and the success rate.
+* **Success** of a rollout: the env's ``info["is_success"]`` after the last step where it reports one
+  (a Gymnasium-Robotics convention), else a last step's cost of at most :data:`SUCCESS_COST` (for the
+  saturating cost, within ``1.18`` cost widths of the target).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from spmt_rl.rollout import rollout
+
+from .results import run_summary, se95, write_results
+
+__all__ = ["SUCCESS_COST", "evaluate_generic", "evaluate_targets", "sample_test_targets"]
+
+log = logging.getLogger(__name__)
+
+#: the last step's cost at or below which a rollout succeeds, where the env reports no ``is_success``
+SUCCESS_COST = 0.5
+
+
+def sample_test_targets(spec, n: int, seed: int) -> np.ndarray:
+    """`(n, T)` targets drawn uniformly from the spec's target range, each one the env admits
+    (:meth:`~spmt_rl.spec.GoalEnvSpec.check_target`), from a generator seeded with ``seed``.
+
+    Raises:
+        ValueError: fewer than ``n`` admissible targets in ``1000 n`` draws (a rule that admits almost nothing).
+    """
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(1000 * max(n, 1)):
+        if len(out) == n:
+            break
+        t = rng.uniform(spec.target_low, spec.target_high)
+        try:
+            out.append(spec.check_target(t))
+        except ValueError:
+            continue
+    if len(out) < n:
+        raise ValueError(f"only {len(out)} of {n} test targets drawn from [{spec.target_low.tolist()}, "
+                         f"{spec.target_high.tolist()}] are admissible in this env")
+    return np.array(out, dtype=np.float64).reshape(n, spec.target_dim)
+
+
+def evaluate_targets(agent, env, targets, rollouts: int = 100, seed: int = 0,
+                     success_cost: float = SUCCESS_COST) -> list[dict[str, Any]]:
+    """Roll ``agent``'s policy out ``rollouts`` times at each target; one summary per target.
+
+    Args:
+        agent: a trained agent (``act``, ``config.horizon``, ``target_offsets``, ``spec``).
+        env: the env (a single Gymnasium env).
+        targets: `(n, T)` targets (scalars for ``T = 1``).
+        rollouts: rollouts per target.
+        seed: seeds the rollouts' reset seeds.
+        success_cost: see the module docstring.
+
+    Returns:
+        Per target: ``target``, ``mean_cost_per_step``, ``stderr95`` (of the per-rollout means; None for one
+        rollout), ``mean_cost_last_fifth``, ``success_rate``, ``rollouts`` and ``cost_curve`` (mean cost
+        after each step).
+    """
+    spec = agent.spec
+    targets = np.asarray(targets, dtype=np.float64).reshape(-1, spec.target_dim)
+    H = agent.config.horizon
+    rng = np.random.default_rng(seed)
+
+    def policy(states, tg):
+        return np.asarray(agent.act(states, tg)).reshape(len(states), -1)
+
+    out = []
+    for tau in targets:
+        costs, success = [], []
+        for _ in range(int(rollouts)):
+            ep = rollout(env, policy, tau, H, seed=int(rng.integers(2**31 - 1)),
+                         target_offsets=getattr(agent, "target_offsets", None))
+            c = ep.costs[0]
+            if len(c) < H:  # an env that ended the episode early keeps its last cost
+                c = np.concatenate([c, np.full(H - len(c), c[-1] if len(c) else np.nan)])
+            costs.append(c)
+            reported = ep.final_info.get("is_success")
+            success.append(bool(reported) if reported is not None else bool(c[-1] <= success_cost))
+        costs = np.array(costs)  # (R, H)
+        per_rollout = costs.mean(1)
+        last = max(1, H // 5)
+        out.append({
+            "target": tau.tolist(), "mean_cost_per_step": float(per_rollout.mean()),
+            "stderr95": float(se95(per_rollout)) if len(per_rollout) > 1 else None,
+            "mean_cost_last_fifth": float(costs[:, H - last:].mean()), "success_rate": float(np.mean(success)),
+            "rollouts": len(costs), "cost_curve": costs.mean(0).tolist(),
+        })  # fmt: skip
+        log.info("target %s: mean cost per step %.4f, success %.0f %%", np.round(tau, 4).tolist(),
+                 out[-1]["mean_cost_per_step"], 100 * out[-1]["success_rate"])
+    return out
+
+
+def evaluate_generic(run_dir: Path, agents: Sequence, env, preset: str | None, rollouts: int, seed: int,
+                     test_targets: int = 10, test_seed: int | None = None) -> dict[str, Any]:
+    """The generic protocol for a run directory (see the module docstring); writes ``results.json`` and
+    ``figures/cost_per_target.png`` and returns the results.
+
+    Args:
+        run_dir: the run directory.
+        agents: the run's agent (one; a run of independent controllers is tested with its first).
+        env: the run's env.
+        preset: the preset's name, for ``results.json``.
+        rollouts: rollouts per target.
+        seed: seeds the rollouts.
+        test_targets: how many test targets to draw.
+        test_seed: seeds the test targets (default ``seed + 1``: apart from the rollouts' seeds).
+    """
+    agent = agents[0]
+    spec = agent.spec
+    test_seed = seed + 1 if test_seed is None else test_seed
+    train = agent.training_targets
+    test = sample_test_targets(spec, test_targets, test_seed)
+    at_train = evaluate_targets(agent, env, train, rollouts, seed)
+    at_test = evaluate_targets(agent, env, test, rollouts, seed + 2)
+    res = run_summary(run_dir, agents, preset)
+    res.update({
+        "protocol": "goal-conditioned", "eval_seed": seed, "test_target_seed": test_seed,
+        "rollouts_per_target": rollouts, "success_cost": SUCCESS_COST,
+        "split": {"train": train.tolist(), "test": test.tolist(),
+                  "test_from": "uniform over the env's target range, drawn with test_target_seed"},
+        "train_targets": at_train, "test_targets": at_test,
+        "mean_cost_train": float(np.mean([r["mean_cost_per_step"] for r in at_train])),
+        "mean_cost_test": float(np.mean([r["mean_cost_per_step"] for r in at_test])),
+        "success_rate_train": float(np.mean([r["success_rate"] for r in at_train])),
+        "success_rate_test": float(np.mean([r["success_rate"] for r in at_test])),
+    })  # fmt: skip
+    write_results(run_dir, res, [("cost_per_target", "eval/cost_per_target", _figure(res))],
+                  step=len(agent.rollouts))
+    log.info("training targets: cost per step %.4f, success %.0f %%; %d test targets: %.4f, %.0f %%",
+             res["mean_cost_train"], 100 * res["success_rate_train"], len(test), res["mean_cost_test"],
+             100 * res["success_rate_test"])
+    return res
+
+
+def _figure(res: dict[str, Any]):
+    """Cost per step against the target's first coordinate, training and test targets apart."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6, 3.5), tight_layout=True)
+    ax = fig.add_subplot()
+    for key, label, marker in (("train_targets", "training targets", "o"), ("test_targets", "test targets", "x")):
+        rows = res[key]
+        x = [r["target"][0] for r in rows]
+        y = [r["mean_cost_per_step"] for r in rows]
+        err = [r["stderr95"] or 0.0 for r in rows]
+        ax.errorbar(x, y, yerr=err, fmt=marker, capsize=2, label=label)
+    ax.set_xlabel("target (first coordinate)")
+    ax.set_ylabel("cost per step")
+    ax.set_ylim(0, 1)
+    ax.set_title(f"{res['name']}: cost per step, {res['rollouts_per_target']} rollouts per target")
+    ax.legend()
+    return fig
