@@ -39,8 +39,9 @@ import numpy as np
 from spmt_rl.envs import lynx_kinematics as kin
 from spmt_rl.rollout import rollout
 
-from .cartpole import agent_policy
+from .generic import agent_policy
 from .presets import TEST_BLOCKS, TOWER_XY, TRAIN_BLOCKS, block_goal
+from .protocols import Protocol, register_protocol
 from .results import run_summary, se95, write_results
 
 __all__ = ["affine_extrapolation", "arm_report", "block_of", "distance_figure", "evaluate_arm", "pooled_arm_figure",
@@ -267,7 +268,7 @@ def evaluate_arm(run_dir: Path, agent, env, preset: str | None, rollouts: int, s
                  r["final_true_distance"], r["stacked"], r["rollouts"])
     t = agent.spec.dt * np.arange(len(next(iter(per_block.values()))["distance_mean"]))
     results = run_summary(run_dir, [agent], preset)
-    results.update({"rollouts_per_block": rollouts, "eval_seed": seed, "time": t.tolist(), "blocks": per_block})
+    results.update({"protocol": PROTOCOL_NAME, "rollouts_per_block": rollouts, "eval_seed": seed, "time": t.tolist(), "blocks": per_block})
     artifacts = [
         (key, f"eval/{key}", distance_figure(t, per_block, key,
                                              f"SPMT-PILCO block stacking ({label}, {rollouts} rollouts)"))
@@ -281,3 +282,26 @@ def evaluate_arm(run_dir: Path, agent, env, preset: str | None, rollouts: int, s
         log.info("tower test: %d of %d towers complete", results["towers"]["complete"], towers)
     write_results(run_dir, results, artifacts, step=len(agent.rollouts))
     return results
+
+
+def report_arm(rows: Sequence[dict], figure: Path | None = None) -> str:
+    """:func:`arm_report` of arm runs' ``results.json``; with ``figure`` (a path), the paper's Figure 6 over
+    seeds (:func:`pooled_arm_figure`) saved there."""
+    if figure is not None:
+        figure.parent.mkdir(parents=True, exist_ok=True)
+        pooled_arm_figure(rows).savefig(figure)
+        log.info("figure: %s", figure)
+    return arm_report(rows)
+
+
+#: Test rollouts per block, and the protocol's name in ``results.json``.
+EVAL_ROLLOUTS, PROTOCOL_NAME = 10, "arm"
+
+
+def _evaluate(run_dir: Path, agents: Sequence, env, preset: dict, rollouts: int, seed: int) -> dict:
+    return evaluate_arm(run_dir, agents[0], env, preset.get("name"), rollouts, seed)
+
+
+#: the block-stacking protocol
+PROTOCOL = Protocol(PROTOCOL_NAME, _evaluate, rollouts=EVAL_ROLLOUTS, report=report_arm)
+register_protocol("SPMTLynxArm-v0", PROTOCOL)

@@ -16,7 +16,10 @@ runs the protocol for a run directory: ``evaluation.json`` at the training targe
 ``generalisation`` ``results.json`` and the figures (:mod:`spmt_rl.experiments.figures`).
 
 A *policy function* is ``policy_fn(states (M, 4), targets (M, 1)) -> actions (M, 1)`` on numpy arrays
-(:data:`spmt_rl.rollout.PolicyFn`); :func:`agent_policy` makes one of an agent.
+(:data:`spmt_rl.rollout.PolicyFn`); :func:`~spmt_rl.experiments.generic.agent_policy` makes one of an agent.
+
+The protocol is registered for ``SPMTCartPole-v0`` (:mod:`~spmt_rl.experiments.protocols`): ``spmt-rl
+evaluate`` and ``spmt-rl report`` use it for every run of that env.
 """
 
 from __future__ import annotations
@@ -31,14 +34,20 @@ import numpy as np
 
 from spmt_rl.rollout import PolicyFn, rollout
 
-from .figures import figure3, figure4, figure4_curves, filmstrip
+from .figures import comparison_figure, comparison_figure4, figure3, figure4, figure4_curves
+from .generic import agent_policy
+from .protocols import Protocol, register_protocol
+from .report import aggregate_seeds, covered_mask, judged_over, report_table
 from .results import run_summary, se95, write_results
 
 __all__ = [
+    "GENERALISATION_ROLLOUTS",
+    "PROTOCOL",
     "TEST_TARGETS",
     "agent_policy",
     "covered_mask",
     "evaluate_cartpole",
+    "filmstrip",
     "evaluate_generalisation",
     "nearest_controller_policy",
     "rollout_costs",
@@ -57,25 +66,14 @@ DT = 0.1
 #: The unseen target of the filmstrip in ``figures/``.
 FILMSTRIP_TARGET = 0.3
 
+#: The protocol's name in ``results.json``.
+PROTOCOL_NAME = "cartpole"
+
+#: Test rollouts per test target of the paper's protocol (and per training target, by default).
+GENERALISATION_ROLLOUTS = 100
+
 
 # ----------------------------------------------------------------------------- policies
-def agent_policy(agent) -> PolicyFn:
-    """The policy function of one SPMT agent (any object with ``act(states (M, 4), targets (M, 1))``).
-
-    Args:
-        agent: e.g. an :class:`~spmt_rl.agents.spmt_pilco.SPMTPILCO`.
-
-    Returns:
-        ``policy_fn(states (M, 4), targets (M, 1)) -> actions (M, 1)``.
-    """
-
-    def policy_fn(states: np.ndarray, targets: np.ndarray) -> np.ndarray:
-        targets = np.asarray(targets, dtype=np.float64).reshape(len(states), -1)
-        return np.asarray(agent.act(np.asarray(states, dtype=np.float64), targets)).reshape(len(states), -1)
-
-    return policy_fn
-
-
 def nearest_controller_policy(agents: Sequence, use_test_target: bool = False) -> PolicyFn:
     """Experiment 3: apply, per row, the single-target controller whose training target is nearest.
 
@@ -125,11 +123,6 @@ def nearest_controller_policy(agents: Sequence, use_test_target: bool = False) -
 
 
 # ----------------------------------------------------------------------------- rollouts
-def covered_mask(targets: Sequence[float] | np.ndarray, covered: float = 1.2) -> np.ndarray:
-    """Which test targets `(T,)` lie in the judged range ``[-covered, covered]`` (edges included): `(T,)` bool."""
-    return np.abs(np.asarray(targets, dtype=np.float64).reshape(-1)) <= covered + 1e-9
-
-
 def target_masks(
     targets: Sequence[float] | np.ndarray, training_targets: Sequence[float] | np.ndarray, covered: float = 1.2
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -315,7 +308,7 @@ def evaluate_cartpole(run_dir: Path, agents: Sequence, preset: str | None, rollo
     xi = np.asarray(agent.config.target_cov)
     res = run_summary(run_dir, agents, preset)
     res.update({
-        "expected_at_-0.5": float(pred["cost_mean"][0].mean()), "incurred_at_-0.5": float(incurred.mean()),
+        "protocol": PROTOCOL_NAME, "expected_at_-0.5": float(pred["cost_mean"][0].mean()), "incurred_at_-0.5": float(incurred.mean()),
         "curves_at_-0.5": figure4_curves(pred["cost_mean"][0], pred["cost_var"][0], incurred, agent.spec.dt),
         "covered": covered, "mean_cost_covered": float(cost[mask].mean()),
         "mean_cost_between": float(cost[between].mean()), "max_cost_covered": float(cost[mask].max()),
@@ -335,3 +328,64 @@ def evaluate_cartpole(run_dir: Path, agents: Sequence, preset: str | None, rollo
              res["mean_cost_between"], res["expected_at_-0.5"], res["incurred_at_-0.5"])
     out["generalisation"] = res
     return out
+
+
+def filmstrip(agent_or_policy_fn, target: float, seed: int, frames: int = 8, horizon: int | None = None) -> np.ndarray:
+    """Frames of one rollout at ``target``, evenly spaced over the rollout and set side by side.
+
+    Args:
+        agent_or_policy_fn: an agent (anything with ``act``) or a policy function
+            ``(states (M, 4), targets (M, 1)) -> actions (M, 1)``.
+        target: target cart position.
+        seed: seed of the env's reset.
+        frames: number of frames ``K`` (including the start and the final state).
+        horizon: steps (default and at most: the env's time limit).
+
+    Returns:
+        `(400, K * 600, 3)` uint8 RGB image.
+    """
+    from .presets import make_env
+
+    policy_fn = agent_policy(agent_or_policy_fn) if hasattr(agent_or_policy_fn, "act") else agent_or_policy_fn
+    if frames < 1:
+        raise ValueError(f"frames must be >= 1, got {frames}")
+    env = make_env("SPMTCartPole-v0", render_mode="rgb_array")
+    try:
+        limit = env.spec.max_episode_steps
+        H = min(int(horizon or limit), limit)  # never past the time limit
+        shots = rollout(env, policy_fn, float(target), H, seed=int(seed), render=True).frames
+    finally:
+        env.close()
+    keep = np.round(np.linspace(0, H, frames)).astype(int)
+    return np.concatenate([shots[i] for i in keep], axis=1).astype(np.uint8)
+
+
+def report_cartpole(rows: Sequence[dict[str, Any]], figure: Path | None = None, figure4: Path | None = None,
+                    covered: float | None = None) -> str:
+    """The table of cart-pole runs' ``results.json`` beside the paper's numbers, pooled by configuration over
+    their seeds (:func:`~spmt_rl.experiments.report.report_table`); with ``figure``, the seed-averaged cost
+    curves of every experiment in one plot saved there (PNG), with ``figure4``, the paper's Figure 4 over
+    seeds. With ``covered`` (m), every run is judged over ``|tau| <= covered`` instead of its preset's range
+    (:func:`~spmt_rl.experiments.report.judged_over`)."""
+    if covered is not None:
+        rows = [judged_over(r, covered) for r in rows]
+    for path, draw in ((figure, comparison_figure), (figure4, comparison_figure4)):
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            draw(aggregate_seeds(rows)).savefig(path)
+            log.info("figure: %s", path)
+    return report_table(rows)
+
+
+def _evaluate(run_dir: Path, agents: Sequence, env, preset: dict[str, Any], rollouts: int, seed: int,
+              generalisation: bool = False, generalisation_rollouts: int | None = None) -> dict[str, Any]:
+    return evaluate_cartpole(run_dir, agents, preset.get("name"), rollouts, seed, generalisation,
+                             generalisation_rollouts or GENERALISATION_ROLLOUTS, preset.get("env_kwargs") or {},
+                             covered=preset.get("covered", 1.2))  # fmt: skip
+
+
+#: the paper's cart-pole protocol
+PROTOCOL = Protocol(PROTOCOL_NAME, _evaluate, rollouts=GENERALISATION_ROLLOUTS, report=report_cartpole,
+                    evaluate_options=("generalisation", "generalisation_rollouts"),
+                    report_options=("figure4", "covered"))
+register_protocol("SPMTCartPole-v0", PROTOCOL)

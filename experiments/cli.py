@@ -19,7 +19,6 @@ import sys
 from pathlib import Path
 
 from .presets import PRESETS
-from .runs import EVAL_ROLLOUTS
 
 __all__ = ["main", "report"]
 
@@ -45,40 +44,17 @@ def _results_files(dirs: list[Path]) -> list[Path]:
 
 def report(run_dirs: list[Path], figure: Path | None = None, covered: float | None = None,
            figure4: Path | None = None) -> str:
-    """The table of runs' ``results.json`` beside the paper's numbers, and the runs pooled by configuration
-    over their seeds; with ``figure``, also the seed-averaged cost curves of every experiment in one plot
-    saved there (PNG); with ``figure4``, the paper's Figure 4 over seeds, one panel per experiment
-    (:func:`~spmt_rl.experiments.figures.comparison_figure4`). A directory that is not a run (a sweep's) stands
-    for every evaluated run below it.
-    With ``covered`` (m), every cart-pole run is judged over ``|tau| <= covered`` instead of its preset's range
-    (:func:`~spmt_rl.experiments.report.judged_over`). Arm runs get their own table
-    (:func:`~spmt_rl.experiments.arm.arm_report`) and figure, the paper's Figure 6 over seeds
-    (:func:`~spmt_rl.experiments.arm.pooled_arm_figure`)."""
-    from .figures import comparison_figure, comparison_figure4
-    from .report import aggregate_seeds, judged_over, report_table
+    """The table of runs' ``results.json`` by the protocol that scored them
+    (:func:`~spmt_rl.experiments.protocols.report_rows`): for cart-pole runs, beside the paper's numbers and
+    pooled by configuration over their seeds, with ``figure`` the seed-averaged cost curves of every
+    experiment in one plot (PNG) and with ``figure4`` the paper's Figure 4 over seeds; with ``covered`` (m),
+    every cart-pole run is judged over ``|tau| <= covered`` instead of its preset's range. Arm runs get their
+    own table and, with ``figure``, the paper's Figure 6 over seeds; runs of any other env, the goal-conditioned
+    protocol's table. A directory that is not a run (a sweep's) stands for every evaluated run below it."""
+    from .protocols import report_rows
 
     rows = [json.loads(f.read_text()) for f in _results_files(run_dirs)]
-    arm = [r for r in rows if "blocks" in r]
-    if arm:
-        if len(arm) != len(rows):
-            raise ValueError("report cart-pole and arm runs separately: these directories hold both")
-        if covered is not None or figure4 is not None:
-            raise ValueError("covered and figure4 are for cart-pole runs; these are arm runs")
-        from .arm import arm_report, pooled_arm_figure
-
-        if figure is not None:
-            figure.parent.mkdir(parents=True, exist_ok=True)
-            pooled_arm_figure(arm).savefig(figure)
-            log.info("figure: %s", figure)
-        return arm_report(arm)
-    if covered is not None:
-        rows = [judged_over(r, covered) for r in rows]
-    for path, draw in ((figure, comparison_figure), (figure4, comparison_figure4)):
-        if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            draw(aggregate_seeds(rows)).savefig(path)
-            log.info("figure: %s", path)
-    return report_table(rows)
+    return report_rows(rows, figure, covered=covered, figure4=figure4)
 
 
 def _positive(text: str) -> int:
@@ -131,8 +107,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="the policy's squash: sin (default) or PILCO's gSat (new runs only)")
     e = sub.add_parser("evaluate", help="evaluate a run by its experiment's protocol")
     e.add_argument("run_dir", type=Path)
-    e.add_argument("--rollouts", type=_positive, default=EVAL_ROLLOUTS,
-                   help=f"rollouts per training target, arm: per block (default {EVAL_ROLLOUTS})")
+    e.add_argument("--rollouts", type=_positive, default=None,
+                   help="test rollouts per target, arm: per block (default: the protocol's: cart-pole 100, arm 10, "
+                        "any other env 20)")
     e.add_argument("--generalisation", action="store_true",
                    help="cart-pole: also the paper's protocol (100 rollouts at -1.5, -1.4, ..., 1.5 m), figures")
     r = sub.add_parser("report", help="cart-pole runs' results beside the paper's numbers, pooled over seeds "
@@ -184,7 +161,8 @@ def _run(args: argparse.Namespace) -> int:
     else:
         from .runs import evaluate
 
-        out = evaluate(args.run_dir, args.rollouts, generalisation=args.generalisation)
+        options = {"generalisation": True} if args.generalisation else {}
+        out = evaluate(args.run_dir, args.rollouts, **options)
         for tau, r in out.get("targets", {}).items():
             log.info(
                 "target %s: mean cost per step %.4f ± %s (95%%), last 2 s %.4f, swing-up %.1f s (median)",

@@ -1,5 +1,5 @@
 """Figures of the cart-pole protocol: Figure 3 (cost per test target), Figure 4 (predicted against
-incurred cost), the experiments compared in one plot, and a filmstrip of one rollout."""
+incurred cost) and the experiments compared in one plot."""
 
 from __future__ import annotations
 
@@ -8,9 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from spmt_rl.rollout import rollout
-
-__all__ = ["comparison_figure", "comparison_figure4", "figure3", "figure4", "figure4_curves", "filmstrip"]
+__all__ = ["comparison_figure", "comparison_figure4", "figure3", "figure4", "figure4_curves"]
 
 
 def figure3(
@@ -201,34 +199,3 @@ def figure4(predicted_mean, predicted_var, incurred, dt: float, title: str = "")
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     return fig
-
-
-def filmstrip(agent_or_policy_fn, target: float, seed: int, frames: int = 8, horizon: int | None = None) -> np.ndarray:
-    """Frames of one rollout at ``target``, evenly spaced over the rollout and set side by side.
-
-    Args:
-        agent_or_policy_fn: an agent (anything with ``act``) or a policy function
-            ``(states (M, 4), targets (M, 1)) -> actions (M, 1)``.
-        target: target cart position.
-        seed: seed of the env's reset.
-        frames: number of frames ``K`` (including the start and the final state).
-        horizon: steps (default and at most: the env's time limit).
-
-    Returns:
-        `(400, K * 600, 3)` uint8 RGB image.
-    """
-    from .cartpole import agent_policy
-    from .presets import make_env
-
-    policy_fn = agent_policy(agent_or_policy_fn) if hasattr(agent_or_policy_fn, "act") else agent_or_policy_fn
-    if frames < 1:
-        raise ValueError(f"frames must be >= 1, got {frames}")
-    env = make_env("SPMTCartPole-v0", render_mode="rgb_array")
-    try:
-        limit = env.spec.max_episode_steps
-        H = min(int(horizon or limit), limit)  # never past the time limit
-        shots = rollout(env, policy_fn, float(target), H, seed=int(seed), render=True).frames
-    finally:
-        env.close()
-    keep = np.round(np.linspace(0, H, frames)).astype(int)
-    return np.concatenate([shots[i] for i in keep], axis=1).astype(np.uint8)

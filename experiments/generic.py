@@ -24,16 +24,31 @@ from typing import Any
 
 import numpy as np
 
-from spmt_rl.rollout import rollout
+from spmt_rl.rollout import PolicyFn, rollout
 
+from .protocols import GENERIC, Protocol, register_protocol
 from .results import run_summary, se95, write_results
 
-__all__ = ["SUCCESS_COST", "evaluate_generic", "evaluate_targets", "sample_test_targets"]
+__all__ = ["PROTOCOL", "SUCCESS_COST", "agent_policy", "evaluate_generic", "evaluate_targets", "report_generic",
+           "sample_test_targets"]
 
 log = logging.getLogger(__name__)
 
 #: the last step's cost at or below which a rollout succeeds, where the env reports no ``is_success``
 SUCCESS_COST = 0.5
+#: test targets drawn per run, and test rollouts per target
+TEST_TARGETS, ROLLOUTS = 10, 20
+
+
+def agent_policy(agent) -> PolicyFn:
+    """The policy function of an agent (anything with ``act(states (M, D), targets (M, T))``):
+    ``policy_fn(states (M, D), targets (M, T)) -> actions (M, F)`` on numpy arrays."""
+
+    def policy_fn(states: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        targets = np.asarray(targets, dtype=np.float64).reshape(len(states), -1)
+        return np.asarray(agent.act(np.asarray(states, dtype=np.float64), targets)).reshape(len(states), -1)
+
+    return policy_fn
 
 
 def sample_test_targets(spec, n: int, seed: int) -> np.ndarray:
@@ -81,9 +96,7 @@ def evaluate_targets(agent, env, targets, rollouts: int = 100, seed: int = 0,
     H = agent.config.horizon
     rng = np.random.default_rng(seed)
 
-    def policy(states, tg):
-        return np.asarray(agent.act(states, tg)).reshape(len(states), -1)
-
+    policy = agent_policy(agent)
     out = []
     for tau in targets:
         costs, success = [], []
@@ -111,7 +124,7 @@ def evaluate_targets(agent, env, targets, rollouts: int = 100, seed: int = 0,
 
 
 def evaluate_generic(run_dir: Path, agents: Sequence, env, preset: str | None, rollouts: int, seed: int,
-                     test_targets: int = 10, test_seed: int | None = None) -> dict[str, Any]:
+                     test_targets: int = TEST_TARGETS, test_seed: int | None = None) -> dict[str, Any]:
     """The generic protocol for a run directory (see the module docstring); writes ``results.json`` and
     ``figures/cost_per_target.png`` and returns the results.
 
@@ -134,7 +147,7 @@ def evaluate_generic(run_dir: Path, agents: Sequence, env, preset: str | None, r
     at_test = evaluate_targets(agent, env, test, rollouts, seed + 2)
     res = run_summary(run_dir, agents, preset)
     res.update({
-        "protocol": "goal-conditioned", "eval_seed": seed, "test_target_seed": test_seed,
+        "protocol": GENERIC, "eval_seed": seed, "test_target_seed": test_seed,
         "rollouts_per_target": rollouts, "success_cost": SUCCESS_COST,
         "split": {"train": train.tolist(), "test": test.tolist(),
                   "test_from": "uniform over the env's target range, drawn with test_target_seed"},
@@ -170,3 +183,31 @@ def _figure(res: dict[str, Any]):
     ax.set_title(f"{res['name']}: cost per step, {res['rollouts_per_target']} rollouts per target")
     ax.legend()
     return fig
+
+
+def report_generic(rows: Sequence[dict[str, Any]], figure: Path | None = None) -> str:
+    """One line per run: cost per step and success rate at its training targets and at its test targets.
+
+    Raises:
+        ValueError: with ``figure`` (the goal-conditioned protocol draws each run's figure in its own
+            ``figures/``, and no pooled one).
+    """
+    if figure is not None:
+        raise ValueError("the goal-conditioned protocol draws no pooled figure; each run's figures/ holds its own")
+    header = ("run", "seed", "trials", "train cost/step", "train success", "test targets", "test cost/step",
+              "test success")
+    lines = [(r["name"], str(r["seed"]), str(r["trials"]), f"{r['mean_cost_train']:.4f}",
+              f"{100 * r['success_rate_train']:.0f} %", str(len(r["split"]["test"])), f"{r['mean_cost_test']:.4f}",
+              f"{100 * r['success_rate_test']:.0f} %") for r in rows]
+    widths = [max(len(h), *(len(x[i]) for x in lines)) for i, h in enumerate(header)]
+    fmt = "  ".join(f"{{:<{w}}}" for w in widths)
+    return "\n".join([fmt.format(*header), *(fmt.format(*x) for x in lines)])
+
+
+def _evaluate(run_dir: Path, agents: Sequence, env, preset: dict[str, Any], rollouts: int, seed: int) -> dict[str, Any]:
+    return evaluate_generic(run_dir, agents, env, preset.get("name"), rollouts, seed)
+
+
+#: the goal-conditioned protocol of every env without one of its own
+PROTOCOL = Protocol(GENERIC, _evaluate, rollouts=ROLLOUTS, report=report_generic)
+register_protocol(None, PROTOCOL)

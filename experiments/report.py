@@ -14,7 +14,7 @@ import numpy as np
 
 from spmt_rl.agents import AgentConfig
 
-__all__ = ["CRITERIA", "PAPER", "POOLED", "aggregate_seeds", "judged_over", "report_table"]
+__all__ = ["CRITERIA", "PAPER", "POOLED", "aggregate_seeds", "covered_mask", "judged_over", "report_table"]
 
 #: Expected and incurred cost per step at ``tau = -0.5`` m from the captions of Figure 4 of the paper.
 PAPER = {"exp1": (0.2399, 0.2380), "exp2": (0.2337, 0.2305), "exp3": (0.1598, 0.1419)}
@@ -94,6 +94,11 @@ def _group_key(row: dict[str, Any]) -> str:
     return name + "".join(f" {k}={v}" for k, v in sorted(off.items()))
 
 
+def covered_mask(targets: Sequence[float] | np.ndarray, covered: float = 1.2) -> np.ndarray:
+    """Which test targets `(T,)` lie in the judged range ``[-covered, covered]`` (edges included): `(T,)` bool."""
+    return np.abs(np.asarray(targets, dtype=np.float64).reshape(-1)) <= covered + 1e-9
+
+
 def judged_over(row: dict[str, Any], covered: float) -> dict[str, Any]:
     """A run's ``results.json`` judged over ``|tau| <= covered`` instead of the range its preset judges it over.
 
@@ -112,8 +117,6 @@ def judged_over(row: dict[str, Any], covered: float) -> dict[str, Any]:
         ValueError: the run has no per-target costs (evaluated without ``--generalisation``), or no test target
             lies in the range.
     """
-    from .cartpole import covered_mask
-
     if isinstance(covered, bool) or not isinstance(covered, int | float | np.integer | np.floating):
         raise TypeError(f"covered must be a positive number (m), got {covered!r} of type {type(covered).__name__}")
     if not 0 < covered < np.inf:
@@ -158,8 +161,6 @@ def aggregate_seeds(rows: Sequence[dict[str, Any]], covered: float = 1.2) -> lis
     Raises:
         ValueError: two runs of one experiment share a seed (a run given twice).
     """
-    from .cartpole import covered_mask
-
     groups: dict[str, list[dict[str, Any]]] = {}
     for r in rows:
         groups.setdefault(_group_key(r), []).append(r)

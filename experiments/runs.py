@@ -1,4 +1,4 @@
-"""Run directories: train (or resume) a preset, and evaluate the result by its experiment's protocol.
+"""Run directories: train (or resume) a preset, and evaluate the result by its env's protocol.
 
 A run directory holds ``preset.json`` (the preset and the overrides it was started with),
 ``checkpoint.pt`` (written after every trial), TensorBoard event files and, after ``evaluate``,
@@ -22,8 +22,9 @@ import torch
 from spmt_rl.agents import SPMTPILCO, check_config
 
 from .presets import PRESETS, Preset, make_env
+from .protocols import protocol_for
 
-__all__ = ["JOB_FILE", "evaluate", "load_agents", "read_preset", "train", "train_and_evaluate"]
+__all__ = ["EVAL_SEED", "JOB_FILE", "evaluate", "load_agents", "read_preset", "train", "train_and_evaluate"]
 
 log = logging.getLogger(__name__)
 
@@ -156,15 +157,15 @@ JOB_FILE = "job.json"
 def train_and_evaluate(preset: str, run_dir: Path, seed: int = 0, config: Preset | None = None,
                        rollouts: int | None = None, generalisation: bool = True,
                        generalisation_rollouts: int | None = None, progress: bool = False) -> dict[str, Any]:
-    """One job of a sweep: train (resuming from the run's checkpoint), then evaluate by the experiment's
-    protocol, then write :data:`JOB_FILE`. A run directory that has that file is finished and is left as it is.
+    """One job of a sweep: train (resuming from the run's checkpoint), then evaluate by the env's protocol,
+    then write :data:`JOB_FILE`. A run directory that has that file is finished and is left as it is.
 
     Args:
         preset, run_dir, seed, config: as for :func:`train`.
-        rollouts: test rollouts per training target (arm: per block); default: 100 for the cart-pole (as
-            the paper's protocol), :data:`EVAL_ROLLOUTS` for the arm.
+        rollouts: test rollouts (per training target; arm: per block); default: the protocol's.
         generalisation: cart-pole: also the paper's protocol (see :func:`evaluate`), with
-            ``generalisation_rollouts`` per test target (default :data:`GENERALISATION_ROLLOUTS`).
+            ``generalisation_rollouts`` per test target (default: the protocol's); ignored by the protocols
+            without it.
         progress: show progress bars.
 
     Returns:
@@ -182,11 +183,9 @@ def train_and_evaluate(preset: str, run_dir: Path, seed: int = 0, config: Preset
     t0 = time.perf_counter()
     agent = train(preset, run_dir, seed=seed, progress=progress, config=config)
     t1 = time.perf_counter()
-    if rollouts is None:
-        env_id = (config or _preset(preset)).env_id
-        rollouts = EVAL_ROLLOUTS if env_id == "SPMTLynxArm-v0" else GENERALISATION_ROLLOUTS
-    evaluate(run_dir, rollouts, generalisation=generalisation,
-             generalisation_rollouts=generalisation_rollouts or GENERALISATION_ROLLOUTS)
+    protocol = protocol_for((config or _preset(preset)).env_id)
+    options = {"generalisation": generalisation, "generalisation_rollouts": generalisation_rollouts}
+    evaluate(run_dir, rollouts, **{k: v for k, v in options.items() if k in protocol.evaluate_options})
     job = {"status": "finished", "trials": len(agent.history), "train_s": t1 - t0,
            "evaluate_s": time.perf_counter() - t1}
     tmp = done.with_suffix(".tmp")
@@ -195,38 +194,41 @@ def train_and_evaluate(preset: str, run_dir: Path, seed: int = 0, config: Preset
     return job
 
 
-#: Test rollouts per training target (arm: per block), at the paper's test targets, and the test seed.
-EVAL_ROLLOUTS, GENERALISATION_ROLLOUTS, EVAL_SEED = 10, 100, 12345
+#: The seed of the test rollouts.
+EVAL_SEED = 12345
 
 
-def evaluate(run_dir: Path, rollouts: int = EVAL_ROLLOUTS, seed: int = EVAL_SEED, generalisation: bool = False,
-             generalisation_rollouts: int = GENERALISATION_ROLLOUTS) -> dict[str, Any]:
-    """Evaluate a run by its experiment's protocol.
+def evaluate(run_dir: Path, rollouts: int | None = None, seed: int = EVAL_SEED, **options) -> dict[str, Any]:
+    """Evaluate a run by its env's protocol (:func:`~spmt_rl.experiments.protocols.protocol_for`): the paper's
+    for the cart-pole (``evaluation.json`` at the training targets; with ``generalisation=True`` the paper's
+    whole protocol, :func:`~spmt_rl.experiments.cartpole.evaluate_cartpole`), block stacking for the arm
+    (:func:`~spmt_rl.experiments.arm.evaluate_arm`), and the goal-conditioned protocol for every other env
+    (:func:`~spmt_rl.experiments.generic.evaluate_generic`).
 
-    The cart-pole: ``rollouts`` rollouts at each training target into ``evaluation.json``; with
-    ``generalisation`` also the paper's protocol (:func:`spmt_rl.experiments.cartpole.evaluate_cartpole`).
-    The arm: ``rollouts`` rollouts at every block (:func:`spmt_rl.experiments.arm.evaluate_arm`).
+    Args:
+        run_dir: the run directory.
+        rollouts: test rollouts (per target; arm: per block); default: the protocol's.
+        seed: the test rollouts' seed.
+        options: the protocol's own options (the cart-pole's ``generalisation``, ``generalisation_rollouts``).
 
     It runs on the run's own torch thread count (the agent's ``threads``, where set; restored after), as
     training did: the predicted costs depend on it at rounding level, so a run evaluated again, alone or
     at the end of its training, gives the same numbers.
+
+    Raises:
+        ValueError: an option the run's protocol does not take.
     """
     run_dir = Path(run_dir)
     preset = read_preset(run_dir)
-    env_kwargs = preset.get("env_kwargs") or {}
-    env = make_env(preset["env_id"], **env_kwargs)
+    protocol = protocol_for(preset["env_id"])
+    protocol.check_options("evaluate", options)
+    env = make_env(preset["env_id"], **(preset.get("env_kwargs") or {}))
     agents = load_agents(run_dir, env)
     before = torch.get_num_threads()
     if agents[0].config.threads is not None:
         torch.set_num_threads(agents[0].config.threads)
     try:
-        if preset["env_id"] == "SPMTLynxArm-v0":
-            from .arm import evaluate_arm
-
-            return evaluate_arm(run_dir, agents[0], env, preset["name"], rollouts, seed)
-        from .cartpole import evaluate_cartpole
-
-        return evaluate_cartpole(run_dir, agents, preset["name"], rollouts, seed, generalisation,
-                                 generalisation_rollouts, env_kwargs, covered=preset.get("covered", 1.2))  # fmt: skip
+        return protocol.evaluate(run_dir, agents, env, preset, protocol.rollouts if rollouts is None else rollouts,
+                                 seed, **{k: v for k, v in options.items() if v is not None})
     finally:
         torch.set_num_threads(before)

@@ -39,7 +39,6 @@ import sys
 from pathlib import Path
 
 from .presets import PRESETS
-from .runs import GENERALISATION_ROLLOUTS
 
 __all__ = ["DEFAULT_SWEEP_DIR", "main", "register_configs"]
 
@@ -87,7 +86,7 @@ def register_configs() -> None:
         "seed": 0,
         "rollouts": None,  # test rollouts per training target (arm: per block); None: the protocol's default
         "generalisation": True,  # cart-pole: the paper's protocol (31 test targets, results.json, figures)
-        "generalisation_rollouts": GENERALISATION_ROLLOUTS,  # cart-pole: rollouts per test target
+        "generalisation_rollouts": None,  # cart-pole: rollouts per test target; None: the protocol's (100)
         "progress": False,
         # one process of one thread per job: the launcher runs as many jobs at once as there are cores
         "experiment": {"agent": {"threads": 1, "search_workers": 1}},

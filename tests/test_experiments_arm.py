@@ -117,11 +117,11 @@ def test_arm_report_pools_seeds_per_block_and_towers(tmp_path):
     assert "| arm-tower | 0, 1 | 0.80 cm, 14/20 | 1.50 cm, 14/20 | 4/20 |" in table
     assert "| arm-stack-release | 2, 3 | 1.10 cm (aim 0.70 cm), 16/20 | 1.40 cm (aim 1.00 cm), 16/20 | 1/20 |" in table
     assert (tmp_path / "fig.png").stat().st_size > 0
-    with pytest.raises(ValueError, match="these are arm runs"):
+    with pytest.raises(ValueError, match="the arm protocol's report takes no covered"):
         report([tmp_path], covered=1.5)
     (tmp_path / "cp").mkdir()
     (tmp_path / "cp" / "results.json").write_text(json.dumps({"preset": "cartpole-exp1", "seed": 0}))
-    with pytest.raises(ValueError, match="separately"):
+    with pytest.raises(ValueError, match=r"one protocol at a time: these directories hold \['arm', 'cartpole'\] runs"):
         report([tmp_path])
 
 

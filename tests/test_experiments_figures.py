@@ -6,8 +6,8 @@ import pytest
 from helpers import FakeAgent, results_row, zero_policy
 
 from spmt_rl.envs.cartpole import SPMTCartPoleEnv
-from spmt_rl.experiments.cartpole import TEST_TARGETS
-from spmt_rl.experiments.figures import comparison_figure, figure3, figure4, filmstrip
+from spmt_rl.experiments.cartpole import TEST_TARGETS, filmstrip
+from spmt_rl.experiments.figures import comparison_figure, figure3, figure4
 from spmt_rl.experiments.report import aggregate_seeds
 
 H = 10
