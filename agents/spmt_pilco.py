@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from spmt_rl import _checks as check
+from spmt_rl.checker import check_spaces
 from spmt_rl.data import transition_dataset
 from spmt_rl.gp import GPModel
 from spmt_rl.rollout import rollout
@@ -94,6 +95,7 @@ class SPMTPILCO:
         cfg = AgentConfig(training_targets=list(training_targets), target_cov=target_cov, policy=policy,
                           horizon=horizon, seed=seed, **config)  # fmt: skip
         spec = spec_of(env)
+        check_spaces(env, time_limit=False)  # the contract's parts that need no reset (the horizon is checked below)
         self.config = check_config(cfg, env)
         self.env, self.spec = env, spec
         self.log_dir = Path(log_dir) if log_dir is not None else None
@@ -262,6 +264,11 @@ class SPMTPILCO:
         else:
             policy_fn = self.act
         ep = rollout(self.env, policy_fn, target, self.config.horizon, seed=seed, target_offsets=self.target_offsets)
+        bad = ~np.isfinite(ep.costs[0])
+        if bad.any():
+            raise ValueError(f"the env reported no finite info['cost'] after {int(bad.sum())} of {bad.size} steps of a "
+                             "rollout: every step's info must hold the saturating cost of the state "
+                             "(spmt_rl.check_goal_env(env) checks an env's contract)")
         return {
             "states": ep.states[0], "actions": ep.actions[0], "next_states": ep.next_states[0],
             "costs": ep.costs[0], "target": np.asarray(target, dtype=np.float64),

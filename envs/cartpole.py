@@ -391,7 +391,7 @@ class SPMTCartPoleEnv(_GoalCartPoleMixin, gym.Env):
 
     def _info(self, obs) -> dict[str, Any]:
         dist, cost = _compute_cost(obs["achieved_goal"], obs["desired_goal"], self.cost_width)
-        return {"cost": float(cost), "tip_distance": float(dist), "target": self.target}
+        return {"cost": float(cost), "tip_distance": float(dist), "target": self.target, "state": self.state.copy()}
 
     def render(self):
         if self.render_mode is None:
@@ -578,7 +578,7 @@ class SPMTCartPoleVectorEnv(_GoalCartPoleMixin, VectorEnv):
 
     def _info(self, obs) -> dict[str, Any]:
         dist, cost = _compute_cost(obs["achieved_goal"], obs["desired_goal"], self.cost_width)
-        return {"cost": cost, "tip_distance": dist, "target": self.target.copy()}
+        return {"cost": cost, "tip_distance": dist, "target": self.target.copy(), "state": self.state.copy()}
 
     def render(self):
         if self.render_mode is None:

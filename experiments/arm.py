@@ -268,7 +268,8 @@ def evaluate_arm(run_dir: Path, agent, env, preset: str | None, rollouts: int, s
                  r["final_true_distance"], r["stacked"], r["rollouts"])
     t = agent.spec.dt * np.arange(len(next(iter(per_block.values()))["distance_mean"]))
     results = run_summary(run_dir, [agent], preset)
-    results.update({"protocol": PROTOCOL_NAME, "rollouts_per_block": rollouts, "eval_seed": seed, "time": t.tolist(), "blocks": per_block})
+    results.update({"protocol": PROTOCOL_NAME, "rollouts_per_block": rollouts, "eval_seed": seed, "time": t.tolist(),
+                    "blocks": per_block})
     artifacts = [
         (key, f"eval/{key}", distance_figure(t, per_block, key,
                                              f"SPMT-PILCO block stacking ({label}, {rollouts} rollouts)"))

@@ -308,7 +308,8 @@ def evaluate_cartpole(run_dir: Path, agents: Sequence, preset: str | None, rollo
     xi = np.asarray(agent.config.target_cov)
     res = run_summary(run_dir, agents, preset)
     res.update({
-        "protocol": PROTOCOL_NAME, "expected_at_-0.5": float(pred["cost_mean"][0].mean()), "incurred_at_-0.5": float(incurred.mean()),
+        "protocol": PROTOCOL_NAME,
+        "expected_at_-0.5": float(pred["cost_mean"][0].mean()), "incurred_at_-0.5": float(incurred.mean()),
         "curves_at_-0.5": figure4_curves(pred["cost_mean"][0], pred["cost_var"][0], incurred, agent.spec.dt),
         "covered": covered, "mean_cost_covered": float(cost[mask].mean()),
         "mean_cost_between": float(cost[between].mean()), "max_cost_covered": float(cost[mask].max()),

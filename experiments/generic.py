@@ -5,8 +5,9 @@ needs nothing beyond the env contract (``docs/guide/new-task.md``): a ``GoalEnvS
 reset option and ``info["cost"]``.
 
 * **Targets.** The training targets, and ``test_targets`` targets drawn uniformly from the env's
-  target range (those its ``target_rule`` admits) with a generator of their own, seeded apart from
-  the rollouts and from training. ``results.json`` lists both sets and says which is which.
+  target range (those its ``target_rule`` admits; from a grid over the range where the rule admits
+  only a lattice) with a generator of their own, seeded apart from the rollouts and from training.
+  ``results.json`` lists both sets and says which is which.
 * **Per target**: ``rollouts`` rollouts of the agent's horizon, each reset with its own seed drawn from
   the evaluation seed; the mean cost per step (``info["cost"]`` after each step) with its 95 %
   standard error, the mean over the last fifth of the steps, and the success rate.
@@ -52,26 +53,9 @@ def agent_policy(agent) -> PolicyFn:
 
 
 def sample_test_targets(spec, n: int, seed: int) -> np.ndarray:
-    """`(n, T)` targets drawn uniformly from the spec's target range, each one the env admits
-    (:meth:`~spmt_rl.spec.GoalEnvSpec.check_target`), from a generator seeded with ``seed``.
-
-    Raises:
-        ValueError: fewer than ``n`` admissible targets in ``1000 n`` draws (a rule that admits almost nothing).
-    """
-    rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(1000 * max(n, 1)):
-        if len(out) == n:
-            break
-        t = rng.uniform(spec.target_low, spec.target_high)
-        try:
-            out.append(spec.check_target(t))
-        except ValueError:
-            continue
-    if len(out) < n:
-        raise ValueError(f"only {len(out)} of {n} test targets drawn from [{spec.target_low.tolist()}, "
-                         f"{spec.target_high.tolist()}] are admissible in this env")
-    return np.array(out, dtype=np.float64).reshape(n, spec.target_dim)
+    """`(n, T)` test targets the env admits, drawn over its target range with a generator seeded with ``seed``
+    (:meth:`~spmt_rl.spec.GoalEnvSpec.sample_targets`)."""
+    return spec.sample_targets(n, np.random.default_rng(seed))
 
 
 def evaluate_targets(agent, env, targets, rollouts: int = 100, seed: int = 0,

@@ -8,10 +8,11 @@ Layers: :mod:`spmt_rl` itself holds the maths and data (``moments``, ``gp``, ``s
 other; :mod:`spmt_rl.experiments` (presets, protocols, reports, the ``spmt-rl`` command) sits on top.
 """
 
+from spmt_rl.checker import GoalEnvError, check_goal_env
 from spmt_rl.envs.registration import register_envs as _register_envs
 from spmt_rl.spec import GoalEnvSpec
 
 __version__ = "0.1.0"
-__all__ = ["GoalEnvSpec", "__version__"]
+__all__ = ["GoalEnvError", "GoalEnvSpec", "__version__", "check_goal_env"]
 
 _register_envs()

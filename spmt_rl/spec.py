@@ -251,6 +251,38 @@ class GoalEnvSpec:
                 raise ValueError(error)
         return arr
 
+    def sample_targets(self, n: int, rng: np.random.Generator, grid: int = 9) -> np.ndarray:
+        """`(n, T)` admissible targets (:meth:`check_target`), drawn with ``rng``: uniformly over the target
+        range, or, where the env's rule admits almost none of those (targets on a lattice, say), from a grid of
+        ``grid`` points per coordinate over the range (without repeats while it has enough points).
+
+        Raises:
+            ValueError: neither way finds ``n`` admissible targets.
+        """
+        out = []
+        for _ in range(50 * n):
+            if len(out) == n:
+                break
+            try:
+                out.append(self.check_target(rng.uniform(self.target_low, self.target_high)))
+            except ValueError:
+                continue
+        if len(out) < n:
+            axes = [np.linspace(lo, hi, grid) for lo, hi in zip(self.target_low, self.target_high, strict=True)]
+            points = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, self.target_dim)
+            ok = []
+            for p in points:
+                try:
+                    ok.append(self.check_target(p))
+                except ValueError:
+                    continue
+            if not ok:
+                raise ValueError(f"no admissible target found in [{self.target_low.tolist()}, "
+                                 f"{self.target_high.tolist()}] (check target_low, target_high and target_rule)")
+            picks = rng.choice(len(ok), size=n - len(out), replace=n - len(out) > len(ok))
+            out += [ok[i] for i in picks]
+        return np.array(out, dtype=np.float64).reshape(n, self.target_dim)
+
     def check_target_cov(self, target_cov) -> np.ndarray:
         """Validate a target covariance ``Xi`` in state space; return it as an exactly symmetric float64 `(D, D)`.
 
