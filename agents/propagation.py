@@ -34,9 +34,8 @@ against the plain composition of the public transforms and against Monte Carlo.
 
 Compiled (``compile=True``): the step runs through ``torch.compile`` (forward and backward), which fuses its
 few hundred small operations into a handful of generated loops around the C++ GP kernels, called from
-inductor's C++ wrapper; on the 2-core machine of ``docs/results/benchmarks.md`` one ``J + dJ`` then takes
-0.45-0.85x the eager time. The first evaluation in a process compiles (50-95 s per distinct set of shapes
-with an empty inductor cache, 15-35 s from the cache; a C++ compiler is needed);
+inductor's C++ wrapper (its speed against the eager step is measured in ``docs/results/benchmarks.md``).
+The first evaluation in a process compiles, once per distinct set of shapes (a C++ compiler is needed);
 the support size ``N`` is marked dynamic, so one compilation serves every dynamics model of a run and the
 generated code does not depend on which ``N`` came first (a resumed run computes as the original). The
 compiled step agrees with the eager one to rounding (fusion reorders sums), not bitwise. Where compiling
@@ -321,7 +320,7 @@ class _NoShimNotice(logging.Filter):
 
 @contextlib.contextmanager
 def _compile_settings():
-    """The settings a prediction runs the compiled step under (entered once per prediction: about 0.1 ms).
+    """The settings a prediction runs the compiled step under (entered once per prediction).
 
     * More compiled variants (target counts, policies) than dynamo's default limit of 8 per function.
     * The forward saves no views for the backward (``recompute_views``): the backward takes the tensors

@@ -1,6 +1,7 @@
 """``spmt-rl``: train a preset, evaluate a run, report runs beside the paper.
 
     spmt-rl train --preset cartpole-exp1 [--trials N] [--seed S] [--run-dir DIR]
+    spmt-rl train --env [module:]ENV_ID --targets T [T ...] [--policy rbf] [--trials N] [--seed S]
     spmt-rl evaluate RUN_DIR [--rollouts N] [--generalisation]
     spmt-rl report RUN_OR_SWEEP_DIR... [--figure PNG] [--figure4 PNG] [--covered M]
     spmt-rl sweep [-m] [experiment=PRESET,...] [seed=...] [experiment.agent.FIELD=...] [hydra options]
@@ -71,6 +72,13 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _target(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a target is a number or comma-separated numbers, got {text!r}") from None
+
+
 def _non_negative(text: str) -> int:
     value = int(text)
     if value < 0:
@@ -87,7 +95,14 @@ def _parser() -> argparse.ArgumentParser:
     presets = "\n".join(f"  {k:<26} {p.description}" for k, p in PRESETS.items())
     t = sub.add_parser("train", help="train (or resume) a preset", epilog=f"presets:\n{presets}",
                        formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    t.add_argument("--preset", required=True, choices=sorted(PRESETS), metavar="PRESET")
+    which = t.add_mutually_exclusive_group(required=True)
+    which.add_argument("--preset", choices=sorted(PRESETS), metavar="PRESET")
+    which.add_argument("--env", metavar="ENV_ID",
+                       help="any registered env that ships a GoalEnvSpec (module:ENV_ID imports module first, from "
+                            "the installed packages or the current directory), with --targets")
+    t.add_argument("--targets", nargs="+", type=_target, default=None, metavar="T",
+                   help="with --env: the training targets, each a number or comma-separated numbers (T > 1)")
+    t.add_argument("--policy", default=None, help="with --env: the policy's registered name (default: rbf)")
     t.add_argument("--trials", type=_positive, default=None, help="total trials (default: the preset's)")
     t.add_argument("--seed", type=_non_negative, default=0)
     t.add_argument("--run-dir", type=Path, default=None, help="default: runs/<preset>-seed<S>")
@@ -149,11 +164,22 @@ def _run(args: argparse.Namespace) -> int:
     if args.command == "train":
         from .runs import train
 
-        run_dir = args.run_dir or Path("runs") / f"{args.preset}-seed{args.seed}"
+        if args.env is not None:
+            if not args.targets:
+                raise ValueError("--env needs --targets: the training targets of your task")
+            from .presets import env_preset
+
+            config = env_preset(args.env, args.targets, args.policy or "rbf", args.trials or 10)
+            name = "env-" + args.env.rsplit(":", 1)[-1]
+        elif args.targets is not None or args.policy is not None:
+            raise ValueError("--targets and --policy go with --env; a preset has its own")
+        else:
+            config, name = None, args.preset
+        run_dir = args.run_dir or Path("runs") / f"{name}-seed{args.seed}"
         names = {"policy_iters": args.policy_iters, "policy_restarts": args.policy_restarts, "squash": args.squash,
                  "threads": args.threads, "search_workers": args.workers, "compile": args.compile}
         overrides = {k: v for k, v in names.items() if v is not None}
-        agent = train(args.preset, run_dir, args.trials, args.seed, progress=not args.no_progress, **overrides)
+        agent = train(name, run_dir, args.trials, args.seed, progress=not args.no_progress, config=config, **overrides)
         log.info("done: %d trials, last cost sum %.3f", len(agent.history), agent.history[-1]["cost_sum"])
         log.info("logs and checkpoint in %s (tensorboard --logdir %s)", run_dir, run_dir)
     elif args.command == "report":

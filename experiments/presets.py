@@ -15,7 +15,8 @@ import numpy as np
 from spmt_rl.agents import AgentConfig
 from spmt_rl.envs.lynx_kinematics import BLOCK_SIZE
 
-__all__ = ["PRESETS", "TEST_BLOCKS", "TOWER_XY", "TRAIN_BLOCKS", "Preset", "block_goal", "make_env"]
+__all__ = ["PRESETS", "TASK_SEARCH", "TEST_BLOCKS", "TOWER_XY", "TRAIN_BLOCKS", "Preset", "block_goal", "env_preset",
+           "make_env"]
 
 TRAIN_BLOCKS = (2, 4, 5)  #: the blocks the arm trains on (paper section 5.2)
 TEST_BLOCKS = (2, 3, 4, 5, 6)  #: the blocks it is tested on (3 interpolates, 6 extrapolates)
@@ -60,35 +61,26 @@ def _xi(*diag: float) -> list[list[float]]:
 
 
 _FIVE = [[-1.0], [-0.5], [0.0], [0.5], [1.0]]
-# 150 L-BFGS iterations per policy search, as PILCO's cart-pole; one restart per search (see docs/history.md)
+# PILCO's cart-pole search: 150 L-BFGS iterations and one restart (docs/history.md#policy-search-settings)
 _CARTPOLE_SEARCH = dict(policy_iters=150, policy_restarts=1)
-# With five targets: restarts only in the first four policy trials (in the tracked five-target runs no
-# later restart ever won; the skipped perturbations are still drawn, so a run whose later restarts would
-# have lost is unchanged bit for bit; single-target controllers keep them, theirs won as late as trial 8),
-# and a search ends once it improved its objective by less than 1e-4 (relative) over 10 iterations (past
-# the first trials the warm-started search gains 0.05-0.2 % in all its 150 iterations). See docs/history.md.
-# And a beam of three policies through the first eight policy trials, the best acting: which swing-up a
-# five-target run settles in is decided in its first trials, and a single search settled in a split or slow
-# optimum on 3 of 5 seeds of Exp. 1, the beam on 1 of 10, at the edge of the range. Each of those trials
-# runs three searches: 38-85 min of training per seed against 16-39 without, two runs sharing two cores
-# (docs/results/cartpole.md, docs/history.md).
+# five targets: restarts in the first four policy trials, stalled searches end, and a beam of three policies
+# through the first eight, against the split and slow optima
+# (docs/history.md#the-slow-swing-up-of-experiment-1-seed-4)
 _FIVE_TARGET_SEARCH = dict(_CARTPOLE_SEARCH, restart_trials=4, policy_stall_rtol=1e-4, beam_size=3, beam_trials=8)
-# The search's propagation steps through torch.compile: 0.45-0.85x the time per evaluation, after a
-# compilation per process of 50-95 s (15-35 s from inductor's cache) (docs/results/benchmarks.md).
+#: the search of a task given by ``spmt-rl train --env`` (any policy): the five-target search without the beam
+TASK_SEARCH = dict(_CARTPOLE_SEARCH, restart_trials=4, policy_stall_rtol=1e-4)
+# the search's propagation compiled with torch.compile (docs/results/benchmarks.md)
 _COMPILED = dict(compile=True)
-# Each policy search shared by two processes of one thread (two cores), the training targets split
-# between them (a single-target controller, Exp. 3, has nothing to split and runs in one process).
+# each search shared by two one-thread processes, the targets split between them
+# (docs/guide/agent.md#using-several-cores)
 _TWO_CORES = dict(search_workers=2, threads=1, **_COMPILED)
-# The arm: one torch thread (its GP and policy are small; more threads only slow runs that share the cores).
+# the arm: the paper's affine policy, one torch thread (docs/history.md#block-stacking)
 _ARM = dict(policy="affine", policy_iters=150, threads=1)
-# Five random rollouts first (the per-block controllers, arm-stack-release): with absolute commands a policy
-# rollout reaches its configuration in one step, so it adds one or two informative transitions and its other
-# steps repeat them, while a random rollout adds ten. With one random rollout the per-block model is too poor
-# to place block 4 reliably (docs/history.md).
+# five random rollouts first: a policy rollout of the arm adds one or two informative transitions, a random one
+# ten (docs/history.md#block-stacking)
 _ARM_RANDOM5 = dict(_ARM, random_rollouts=5)
-# Where arm-stack-release holds the block before the release: 8 mm above its resting goal. Aimed at the
-# resting goal itself, every downward calibration error presses the block into the tower; a scripted placer
-# stacked 3-7 of 10 there and 8-10 of 10 from 8 mm above (docs/history.md).
+# the block is released 8 mm above its resting goal, so that calibration errors do not press it into the tower
+# (docs/history.md#block-stacking)
 _RELEASE_HEIGHT = 0.008
 
 
@@ -99,22 +91,12 @@ def _arm_stack(commands: int = 0, **agent) -> AgentConfig:
     return AgentConfig([list(block_goal(j)) for j in TRAIN_BLOCKS], xi, **agent)
 
 
-# arm-tower: the state holds the last servo command as well as the block (the arm env's observe_command), so
-# the model sees where this episode's calibration puts the arm and an affine policy on [x, u_prev, tau - x]
-# can correct its own miss from one step to the next; the learner's cost asks for a level gripper
-# (level_weight = b: a block released from a tilted gripper falls off a tall tower); the first two steps aim
-# 3 cm above the place target, so that the first, coarsest move cannot press the block into the tower; the
-# block is released 8 mm above its resting goal (docs/history.md, block stacking).
+# arm-tower: the last servo command in the state, a level gripper in the learner's cost, the first two steps
+# aimed 3 cm above the place target (docs/history.md#block-stacking)
 _TOWER_ENV = {"release_height": _RELEASE_HEIGHT, "observe_command": True, "level_weight": BLOCK_SIZE}
 _APPROACH = dict(approach_offset=[0.0, 0.0, 0.03], approach_steps=2)
-# arm-tower-feedback: arm-tower with the feedback policy moving the last command by up to u_max a step,
-# u = c + u_max sin(K r), r the cost's residual (the block's offset from its aim and the gripper's tilt):
-# an integral controller that rests exactly where the cost is zero, at every target, so it reaches the
-# unseen block 6 as well as the training blocks, and corrects the servos' calibration errors from the
-# camera's view. A step bound of u_max / 2 was slower and stacked less. It climbs from the start over
-# several steps, so it aims above the tower for three steps, not two: with two, a block still below the
-# tower top at the tower's side struck it in 3 of 10 episodes at block 6 on one seed of five
-# (docs/history.md, block stacking).
+# arm-tower-feedback: the feedback policy moving the last command, an integral controller on the cost's residual
+# that rests at every target, aimed above the tower for three steps (docs/history.md#block-stacking)
 _FEEDBACK = dict(_ARM_RANDOM5, policy="feedback", policy_increment=1.0, **dict(_APPROACH, approach_steps=3))
 
 
@@ -203,11 +185,40 @@ PRESETS: dict[str, Preset] = {
 }
 
 
+def env_preset(env_id: str, targets, policy: str = "rbf", trials: int = 10) -> Preset:
+    """The experiment of ``spmt-rl train --env``: any registered env that ships a ``GoalEnvSpec``, the given
+    training targets `(n, T)`, ``policy`` with :data:`TASK_SEARCH`, and ``trials`` trials."""
+    return Preset(env_id, AgentConfig([list(np.atleast_1d(t)) for t in targets], policy=policy, **TASK_SEARCH),
+                  trials=trials, description=f"{env_id}: {len(targets)} training targets, {policy} policy")
+
+
 def make_env(env_id: str, **kwargs):
-    """``gym.make(env_id, **kwargs)`` with the spmt-rl environments registered."""
+    """``gym.make(env_id, **kwargs)`` with the spmt-rl environments registered.
+
+    An id ``module:EnvId`` (Gymnasium's form for an env that a module registers when imported) imports
+    ``module`` first, from the installed packages or, failing that, from the current directory, as
+    ``python -m`` would: ``examples.goal_pendulum:GoalPendulum-v0`` from the repository's root.
+    """
     import gymnasium as gym
 
     from spmt_rl.envs.registration import register_envs
 
     register_envs()
+    if ":" in env_id:
+        _import_from_here(env_id.split(":", 1)[0])
     return gym.make(env_id, **kwargs)
+
+
+def _import_from_here(module: str) -> None:
+    import importlib
+    import os
+    import sys
+
+    try:
+        importlib.import_module(module)
+    except ModuleNotFoundError as e:
+        here = os.getcwd()
+        if here in sys.path or not (e.name == module or module.startswith(f"{e.name}.")):
+            raise
+        sys.path.insert(0, here)
+        importlib.import_module(module)

@@ -78,16 +78,16 @@ def test_agent_applies_its_schedule(small_agent):
     np.testing.assert_allclose(np.concatenate(seen)[:, 0], [-0.3] * 3 + [-0.5] * 5)
 
 
-@pytest.mark.parametrize("kw, match", [
-    (dict(approach_steps=2), "go together"),
-    (dict(approach_offset=[0.1]), "go together"),
-    (dict(approach_offset=[0.1], approach_steps=8), r"approach_steps must be an integer in \[0, 8\)"),
-    (dict(approach_offset=[0.1], approach_steps=True), "approach_steps"),
-    (dict(approach_offset=[0.1, 0.2], approach_steps=1), "approach_offset must be 1 finite"),
-    (dict(approach_offset=[float("nan")], approach_steps=1), "approach_offset must be 1 finite"),
-    (dict(approach_offset=[True], approach_steps=1), "approach_offset must be 1 finite"),
-    (dict(approach_offset="up", approach_steps=1), "approach_offset must be 1"),
+@pytest.mark.parametrize("kw, err, match", [
+    (dict(approach_steps=2), ValueError, "go together"),
+    (dict(approach_offset=[0.1]), ValueError, "go together"),
+    (dict(approach_offset=[0.1], approach_steps=8), ValueError, r"approach_steps must be an integer in \[0, 8\)"),
+    (dict(approach_offset=[0.1], approach_steps=True), TypeError, "approach_steps"),
+    (dict(approach_offset=[0.1, 0.2], approach_steps=1), ValueError, r"approach_offset must be 1 real numbers"),
+    (dict(approach_offset=[float("nan")], approach_steps=1), ValueError, "approach_offset must be 1 real numbers"),
+    (dict(approach_offset=[True], approach_steps=1), TypeError, "approach_offset must be 1 real numbers"),
+    (dict(approach_offset="up", approach_steps=1), TypeError, "approach_offset must be 1"),
 ])  # fmt: skip
-def test_bad_schedules_raise(small_agent, kw, match):
-    with pytest.raises(ValueError, match=match):
+def test_bad_schedules_raise(small_agent, kw, err, match):
+    with pytest.raises(err, match=match):
         small_agent(**kw)

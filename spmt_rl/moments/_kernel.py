@@ -86,9 +86,8 @@ _ext: dict = {}  # "op": the C++ operators, or None once their build failed
 _BLOCK_BYTES = 8 * 2**20
 
 # exp(x) = exp2(x log2 e): the scale is folded into the GEMM's left factor, an O(N D) pass. Which of torch's
-# float64 exp and exp2 is faster depends on the CPU (benchmarks/bench_propagation.py prints both rates):
-# exp2 ran about 2x exp on one of this project's machines (1.05-1.22 vs 0.41-0.62 G/s) and 0.5-0.8x on an
-# AVX-512 one, where J + dJ came out the same within noise either way. The extra rounding (relative
+# float64 exp and exp2 is faster depends on the CPU (benchmarks/bench_propagation.py prints both rates;
+# docs/history.md#propagation-speed has the measurements). The extra rounding (relative
 # |x| 2^-53 at exponent x) is of the order of the GEMM's own rounding of the exponent, so the result is as
 # exact as the plain exp of the same GEMM.
 LOG2E = 1.4426950408889634
