@@ -15,12 +15,14 @@ import numpy as np
 
 from spmt_rl.gp import GPModel
 
-__all__ = ["FALLBACK_INDUCING_JITTER", "INDEFINITE_TOLERANCE", "check_definite", "stabilise_model"]
+__all__ = ["FALLBACK_INDUCING_JITTER", "INDEFINITE_TOLERANCE", "VANISHED", "check_definite", "stabilise_model"]
 
 #: relative jitter put on the sparse GP's inducing-point matrix once a prediction under it has failed (kept after)
 FALLBACK_INDUCING_JITTER = 1e-8
 #: a predicted state covariance whose smallest eigenvalue is below -this times its largest is reported
 INDEFINITE_TOLERANCE = 1e-9
+#: the scale, relative to the largest predicted covariance, below which one counts as vanished
+VANISHED = 1e-9
 
 
 def stabilise_model(model: GPModel, what: str) -> bool:
@@ -41,9 +43,15 @@ def stabilise_model(model: GPModel, what: str) -> bool:
 
 def check_definite(covs: np.ndarray, trial: int) -> float:
     """The smallest eigenvalue of the predicted state covariances `(..., D, D)` relative to each one's largest
-    (over all targets and steps); warns if it is below ``-INDEFINITE_TOLERANCE``."""
+    (over all targets and steps); warns if it is below ``-INDEFINITE_TOLERANCE``.
+
+    A covariance that has all but vanished (a closed loop that holds the state at a fixed point), whose largest
+    eigenvalue is below :data:`VANISHED` times the largest of all of them, is measured against that floor
+    instead: its eigenvalues are round-off of the others' size, not a sign of lost definiteness."""
     eig = np.linalg.eigvalsh(covs)
-    worst = float((eig[..., 0] / np.maximum(eig[..., -1], np.finfo(np.float64).tiny)).min())
+    top = eig[..., -1]
+    floor = max(VANISHED * float(top.max(initial=0.0)), np.finfo(np.float64).tiny)
+    worst = float((eig[..., 0] / np.maximum(top, floor)).min())
     if worst < -INDEFINITE_TOLERANCE:
         warnings.warn(f"trial {trial}: a predicted state covariance is indefinite (smallest eigenvalue {worst:.1e} "
                       "times its largest): moment matching has lost precision, so the predicted costs are "

@@ -77,10 +77,10 @@ def test_block_goals_sit_on_the_tower():
 def test_every_preset_builds_a_valid_agent(name):
     """The agent's own validation accepts every preset; its horizon is None or within the time limit."""
     p = PRESETS[name]
-    limit = gym.spec(p.env_id).max_episode_steps
+    env = make_env(p.env_id, **p.env_kwargs)  # an id "module:EnvId" registers its env by importing the module
+    limit = env.spec.max_episode_steps
     assert p.agent.horizon is None or 1 <= p.agent.horizon <= limit
     assert p.trials >= 1 and p.description
-    env = make_env(p.env_id, **p.env_kwargs)
     try:
         agent = SPMTPILCO.from_config(env, p.agent, progress=False)
         assert agent.config.horizon == (p.agent.horizon or limit)

@@ -136,6 +136,10 @@ def test_indefinite_predicted_covariances_are_measured_and_reported():
         assert got == pytest.approx((eig[..., 0] / eig[..., -1]).min(), rel=1e-12)
         assert check_definite(np.zeros((2, 4, 4)), trial=7) == 0.0  # a deterministic state
         assert check_definite(np.diag([1.0, -1e-10]), trial=7) == pytest.approx(-1e-10)  # round-off: quiet
+        # a state held at a fixed point: its covariance vanishes (1e-10 beside 0.9 at an earlier step), and its
+        # round-off is measured against 1e-9 of the largest, not against its own 1e-20 (which gave -1e10)
+        held = np.stack([np.diag([0.9, 0.5]), np.diag([3e-10, -1e-20]), np.diag([1e-20, -1e-20])])
+        assert check_definite(held, trial=7) == pytest.approx(-1e-20 / 0.9e-9)
     bad = psd.copy()
     bad[1, 2] = np.diag([192.0, 1.0, 1.0, -0.0067])  # as seen under a sparse GP with a singular K_mm
     with pytest.warns(RuntimeWarning, match=r"trial 7: a predicted state covariance is indefinite \(smallest "
