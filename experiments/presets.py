@@ -172,6 +172,12 @@ PRESETS: dict[str, Preset] = {
         )
         for j in TEST_BLOCKS
     },
+    # a task of one's own, added as a user would: the env is examples/goal_pendulum.py (docs/guide/new-task.md)
+    "pendulum-swingup": Preset(
+        "examples.goal_pendulum:GoalPendulum-v0",
+        AgentConfig([[np.pi - 0.3], [np.pi], [np.pi + 0.3]], _xi(0, 0), num_basis=50, **TASK_SEARCH, threads=1),
+        trials=10, description="a task of one's own: a pendulum held at a target angle in [pi - 0.4, pi + 0.4]",
+    ),
     "cartpole-tiny": Preset(
         "SPMTCartPole-v0",
         AgentConfig([[-0.5], [0.5]], _xi(0, 0, 0, 0), horizon=10, num_basis=10, policy_iters=5, gp_iters=30),
