@@ -16,6 +16,8 @@ $(STAMP): pyproject.toml
 	$(PIP) install --upgrade pip
 	$(PIP) install torch==2.13.0
 	$(PIP) install -e '.[dev,sweep]'
+	@# the C++ kernel of the GP's moment matching, built once per install (without a compiler: a warning)
+	$(PY) -c "from spmt_rl.moments import _kernel; _kernel.extension_available()"
 	touch $(STAMP)
 
 test: install

@@ -76,7 +76,8 @@ def test_interrupted_learn_resumes_exactly(small_agent, tmp_path):
             np.testing.assert_array_equal(r1[k], r2[k])
 
 
-@pytest.mark.parametrize("event", ["model_fit", "search_step", "policy_search"])
+@pytest.mark.parametrize("event", [pytest.param("model_fit", marks=pytest.mark.slow), "search_step",
+                                   pytest.param("policy_search", marks=pytest.mark.slow)])  # fmt: skip
 def test_a_learn_killed_inside_a_trial_resumes_exactly(small_agent, tmp_path, event):
     """Killed during trial 2 (after its model fit, in the middle of its search, or after the search), the run
     resumes from the checkpoint of trial 1 and ends as the uninterrupted run does, policy and generators

@@ -153,9 +153,13 @@ def monte_carlo(policy, gp, xi, horizon, n=40000, seed=3):
     return torch.stack(out_m), torch.stack(out_s)
 
 
-@pytest.mark.parametrize("make", [affine, lambda: rbf(seed=5), lambda: affine(increment=0.15),
-                                  lambda: rbf(seed=5, increment=0.15), lambda: feedback(scale=1.0, increment=0.15)],
-                         ids=["affine", "rbf", "affine-increment", "rbf-increment", "feedback-increment"])
+# the absolute-command policies are slow-marked: the incremental ones take the same command-dim path with the
+# increment on top, and test_propagation.py checks both policy classes against Monte Carlo without command dims
+@pytest.mark.parametrize("make", [pytest.param(affine, marks=pytest.mark.slow),
+                                  pytest.param(lambda: rbf(seed=5), marks=pytest.mark.slow),
+                                  lambda: affine(increment=0.15), lambda: rbf(seed=5, increment=0.15),
+                                  lambda: feedback(scale=1.0, increment=0.15)],
+                         ids=["affine", "rbf", "affine-increment", "rbf-increment", "feedback-increment"])  # fmt: skip
 def test_propagation_matches_monte_carlo(toy_gp, make):
     """Documented tolerance: |mean difference| < 0.05 MC sd and sds within 6 % over 6 steps, every state dim
     (the command dims included); the MC error of a mean is 0.005 sd and of an sd 0.4 %. Measured: 0.011 sd and

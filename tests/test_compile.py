@@ -80,6 +80,7 @@ def _run(prop, policy, taus=(-0.5, 0.0, 0.5)):
     return traj.detach(), [p.grad.clone() for p in policy.parameters()]
 
 
+@pytest.mark.slow  # three targets compile graphs of their own; the default suite compiles the single-target ones
 def test_compiled_propagation_equals_eager(ext, cartpole_gp, cartpole_gp_small):
     """Trajectory, costs and gradient: the compiled step agrees with the eager one to rounding, amplified as
     in ``test_propagation_batched_equals_looped`` (the model-uncertainty term's cancellation); then a model
@@ -100,8 +101,8 @@ def test_compiled_propagation_equals_eager(ext, cartpole_gp, cartpole_gp_small):
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 2
 
 
-@pytest.mark.parametrize("policy_kind", ["affine", "rbf"])
-def test_a_single_target_compiles_to_the_eager_gradient(ext, cartpole_gp, policy_kind):
+@pytest.mark.parametrize("policy_kind", [pytest.param("affine", marks=pytest.mark.slow), "rbf"])
+def test_a_single_target_compiles_to_the_eager_gradient(ext, cartpole_gp, cartpole_gp_small, policy_kind):
     """One target, both policies: the compiled step's trajectory and gradient agree with the eager ones.
 
     With one target the compiled backward used to save several views of one buffer (the contraction's
@@ -110,14 +111,20 @@ def test_a_single_target_compiles_to_the_eager_gradient(ext, cartpole_gp, policy
     whole tensors are saved. Tolerances as in ``test_propagation_batched_equals_looped``: the
     model-uncertainty term's cancellation (an amplification of ~3e10 with this fixture, estimated there) turns
     the compiled kernels' other rounding into differences of about 1e-6 in the means (1.2e-6 measured on an
-    AVX2 CPU), against errors of order one that this guards."""
-    policy = _affine(0) if policy_kind == "affine" else helpers.rbf_policy(num_basis=20, seed=0)
-    ref, gref = _run(Propagator(SPEC, policy, cartpole_gp.factors(), XI, 4), policy, taus=(0.3,))
-    got, ggot = _run(Propagator(SPEC, policy, cartpole_gp.factors(), XI, 4, compile=True), policy, taus=(0.3,))
-    torch.testing.assert_close(got.means, ref.means, rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(got.cost_means, ref.cost_means, rtol=1e-4, atol=1e-5)
-    for a, b in zip(ggot, gref, strict=True):
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+    AVX2 CPU), against errors of order one that this guards.
+    Then a model of another support size and a new policy object run on the same compiled graphs (the support
+    size is dynamic: one compilation serves a whole run)."""
+    torch._dynamo.reset()
+    torch._dynamo.utils.counters.clear()
+    for k, gp in enumerate((cartpole_gp, cartpole_gp_small)):
+        policy = _affine(k) if policy_kind == "affine" else helpers.rbf_policy(num_basis=20, seed=k)
+        ref, gref = _run(Propagator(SPEC, policy, gp.factors(), XI, 4), policy, taus=(0.3,))
+        got, ggot = _run(Propagator(SPEC, policy, gp.factors(), XI, 4, compile=True), policy, taus=(0.3,))
+        torch.testing.assert_close(got.means, ref.means, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(got.cost_means, ref.cost_means, rtol=1e-4, atol=1e-5)
+        for a, b in zip(ggot, gref, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 2  # the first step has no cost
 
 
 def test_failed_compilation_falls_back_to_the_eager_step(cartpole_gp, monkeypatch, caplog):

@@ -154,6 +154,7 @@ def test_every_policy_trial_records_how_definite_its_prediction_is(learned):
     assert all("predicted_cov_min_eig" not in r for r in agent.history if r["kind"] == "random")
 
 
+@pytest.mark.slow  # worker processes; the retry itself is checked in one process above
 def test_with_worker_processes_the_repeated_search_is_the_search_under_the_jittered_model(small_agent, tmp_path,
                                                                                           monkeypatch):
     """The retry sends the jittered factors to the workers: the trial is the one a run jittered from the

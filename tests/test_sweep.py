@@ -63,6 +63,7 @@ def test_a_2x2_sweep_through_the_local_launcher(tmp_path):
     assert again.stdout.count("finished earlier") + again.stderr.count("finished earlier") >= 4, again.stderr[-2000:]
 
 
+@pytest.mark.slow  # the Slurm launcher's local executor: the same job path as the local launcher above
 def test_a_sweep_through_submitits_local_executor(tmp_path):
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
     sweep(tmp_path, "seed=3", "hydra/launcher=submitit_local", "hydra.launcher.timeout_min=10")
@@ -96,6 +97,7 @@ def test_a_killed_sweep_started_again_skips_the_finished_job_and_resumes_the_kil
     assert job["status"] == "finished" and job["trials"] == 6
 
 
+@pytest.mark.slow
 def test_a_failing_job_is_logged_at_once_in_its_own_log_and_the_others_run(tmp_path):
     """Hydra keeps a job's exception until the sweep ends; the job's log must say it when it happens."""
     out = sweep(tmp_path, "seed=0", "experiment.agent.num_basis=0,5", "hydra.launcher.n_jobs=1", check=False)

@@ -168,12 +168,14 @@ def _extension_name() -> str:
     """The build's name: ``-march=native`` binaries are specific to the CPU (and torch), so the name
     carries a hash of both, and a cache directory shared between machines never serves a foreign one; and of
     the source, so that another version of the package never rebuilds over a library a running process has
-    loaded."""
+    loaded; and of where the source and torch are installed, which the build's commands name, so that two
+    installs on one machine (two clones, two virtual environments) each keep their build instead of
+    rebuilding over each other's."""
     flags = ""
     with contextlib.suppress(OSError):
         flags = next((ln for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("flags")), "")
     key = "|".join([torch.__version__, platform.machine(), platform.processor(), flags, " ".join(_CFLAGS),
-                    hashlib.sha1(_SOURCE.read_bytes()).hexdigest()])
+                    hashlib.sha1(_SOURCE.read_bytes()).hexdigest(), str(_SOURCE), str(Path(torch.__file__).parent)])
     return "spmt_rl_exp_pair_" + hashlib.sha1(key.encode()).hexdigest()[:12]
 
 
