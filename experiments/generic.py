@@ -12,8 +12,9 @@ reset option and ``info["cost"]``.
   the evaluation seed; the mean cost per step (``info["cost"]`` after each step) with its 95 %
   standard error, the mean over the last fifth of the steps, and the success rate.
 * **Success** of a rollout: the env's ``info["is_success"]`` after the last step where it reports one
-  (a Gymnasium-Robotics convention), else a last step's cost of at most :data:`SUCCESS_COST` (for the
-  saturating cost, within ``1.18`` cost widths of the target).
+  (a Gymnasium-Robotics convention); else a cost of at most :data:`SUCCESS_COST` (for the saturating
+  cost, within ``1.18`` cost widths of the target) at every step of the last fifth of the episode: the
+  target is held, not passed through on the way elsewhere.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ __all__ = ["PROTOCOL", "SUCCESS_COST", "agent_policy", "evaluate_generic", "eval
 
 log = logging.getLogger(__name__)
 
-#: the last step's cost at or below which a rollout succeeds, where the env reports no ``is_success``
+#: the cost a rollout must stay at or below over its last fifth to succeed (where the env reports no is_success)
 SUCCESS_COST = 0.5
 #: test targets drawn per run, and test rollouts per target
 TEST_TARGETS, ROLLOUTS = 10, 20
@@ -81,6 +82,7 @@ def evaluate_targets(agent, env, targets, rollouts: int = 100, seed: int = 0,
     rng = np.random.default_rng(seed)
 
     policy = agent_policy(agent)
+    last = max(1, H // 5)  # the steps of the last fifth of the episode
     out = []
     for tau in targets:
         costs, success = [], []
@@ -92,10 +94,10 @@ def evaluate_targets(agent, env, targets, rollouts: int = 100, seed: int = 0,
                 c = np.concatenate([c, np.full(H - len(c), c[-1] if len(c) else np.nan)])
             costs.append(c)
             reported = ep.final_info.get("is_success")
-            success.append(bool(reported) if reported is not None else bool(c[-1] <= success_cost))
+            held = bool(np.all(c[H - last:] <= success_cost))
+            success.append(bool(reported) if reported is not None else held)
         costs = np.array(costs)  # (R, H)
         per_rollout = costs.mean(1)
-        last = max(1, H // 5)
         out.append({
             "target": tau.tolist(), "mean_cost_per_step": float(per_rollout.mean()),
             "stderr95": float(se95(per_rollout)) if len(per_rollout) > 1 else None,
