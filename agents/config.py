@@ -2,7 +2,7 @@
 
 :class:`AgentConfig` is everything that defines a run; it is saved with every checkpoint.
 :func:`check_config` validates it against an env, once, at the agent's boundary, and returns it
-normalised.
+normalised; :func:`check_act_inputs` is the one check of what the agent is asked to act on.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from spmt_rl.spec import GoalEnvSpec
 from .policies import SQUASHES, check_increment, policy_class
 from .targets import proposal_grid
 
-__all__ = ["TARGET_PROPOSALS", "TARGET_STRATEGIES", "AgentConfig", "check_config", "spec_of"]
+__all__ = ["TARGET_PROPOSALS", "TARGET_STRATEGIES", "AgentConfig", "check_act_inputs", "check_config", "spec_of"]
 
 TARGET_STRATEGIES = ("utility", "round_robin", "random")
 TARGET_PROPOSALS = (None, "worst_predicted")
@@ -245,3 +245,25 @@ def check_config(cfg: AgentConfig, env) -> AgentConfig:
     _non_negative_float("restart_noise", cfg.restart_noise)
     return replace(cfg, training_targets=targets.tolist(), target_cov=xi.tolist(), horizon=horizon, seed=int(cfg.seed),
                    approach_offset=offset, approach_steps=steps, policy_increment=increment, compile=compile_)
+
+
+def check_act_inputs(spec: GoalEnvSpec, cfg: AgentConfig, state, target) -> tuple[np.ndarray, np.ndarray]:
+    """The agent's acting inputs, checked: states `(D,)`/`(B, D)` and targets `(T,)`/`(B, T)` as float64, finite,
+    the targets within the env's range widened by the approach offset (``cfg.approach_offset``: rollouts show
+    the policy its approach aims). ``ValueError`` otherwise."""
+    try:
+        x = np.asarray(state, dtype=np.float64)
+        t = np.asarray(target, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"state and target must be arrays of numbers, got {state!r} and {target!r}") from None
+    if x.shape[-1:] != (spec.state_dim,) or t.shape[-1:] != (spec.target_dim,) or x.ndim > 2 or t.ndim > 2:
+        raise ValueError(f"state must be ({spec.state_dim},) or (B, {spec.state_dim}) and target "
+                         f"({spec.target_dim},) or (B, {spec.target_dim}); got {x.shape} and {t.shape}")
+    if not np.all(np.isfinite(x)):
+        raise ValueError(f"state (the observation) holds NaN or inf: {x.tolist() if x.size < 20 else '...'}")
+    off = np.zeros(spec.target_dim) if cfg.approach_offset is None else np.array(cfg.approach_offset)
+    lo, hi = spec.target_low + np.minimum(off, 0), spec.target_high + np.maximum(off, 0)
+    if not np.all(np.isfinite(t)) or np.any(t < lo) or np.any(t > hi):
+        raise ValueError(f"target must be finite and within [{lo.tolist()}, {hi.tolist()}], got "
+                         f"{t.tolist() if t.size < 20 else '...'}")
+    return x, t

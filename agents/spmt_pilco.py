@@ -44,7 +44,7 @@ from spmt_rl.rollout import rollout
 from . import targets as tg
 from .callbacks import CheckpointCallback, ProgressCallback, TensorBoardCallback
 from .checkpoint import hold_run_dir, previous_checkpoint, read_checkpoint, restore_agent, save_checkpoint
-from .config import AgentConfig, check_config, spec_of
+from .config import AgentConfig, check_act_inputs, check_config, spec_of
 from .model_health import check_definite, stabilise_model
 from .policies import Policy, PolicyFeatures, make_policy
 from .propagation import Propagator, Trajectory
@@ -141,14 +141,9 @@ class SPMTPILCO:
 
     @property
     def target_offsets(self) -> np.ndarray | None:
-        """`(H, T)` offset of the policy's aim from the target at each step (the approach schedule of
-        :class:`AgentConfig`), or None without one."""
-        cfg = self.config
-        if cfg.approach_offset is None:
-            return None
-        off = np.zeros((cfg.horizon, self.spec.target_dim))
-        off[: cfg.approach_steps] = cfg.approach_offset
-        return off
+        """`(H, T)` offset of the policy's aim from the target at each step, or None
+        (:func:`~spmt_rl.agents.targets.approach_offsets`)."""
+        return tg.approach_offsets(self.config, self.spec.target_dim)
 
     @property
     def target_states(self) -> torch.Tensor:
@@ -176,31 +171,11 @@ class SPMTPILCO:
         Raises:
             ValueError: a state or target of the wrong size, with NaN/inf, or a target out of range.
         """
-        state, target = self._checked_inputs(state, target)
+        state, target = check_act_inputs(self.spec, self.config, state, target)
         s = torch.as_tensor(state, device=self.device)
         t = torch.as_tensor(self.spec.target_state(target), device=self.device)
         with torch.no_grad():
             return self.policy.act(s, t).cpu().numpy()
-
-    def _checked_inputs(self, state, target) -> tuple[np.ndarray, np.ndarray]:
-        spec = self.spec
-        try:
-            x = np.asarray(state, dtype=np.float64)
-            t = np.asarray(target, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"state and target must be arrays of numbers, got {state!r} and {target!r}") from None
-        if x.shape[-1:] != (spec.state_dim,) or t.shape[-1:] != (spec.target_dim,) or x.ndim > 2 or t.ndim > 2:
-            raise ValueError(f"state must be ({spec.state_dim},) or (B, {spec.state_dim}) and target "
-                             f"({spec.target_dim},) or (B, {spec.target_dim}); got {x.shape} and {t.shape}")
-        if not np.all(np.isfinite(x)):
-            raise ValueError(f"state (the observation) holds NaN or inf: {x.tolist() if x.size < 20 else '...'}")
-        off = np.zeros(spec.target_dim) if self.config.approach_offset is None else \
-            np.array(self.config.approach_offset)
-        lo, hi = spec.target_low + np.minimum(off, 0), spec.target_high + np.maximum(off, 0)
-        if not np.all(np.isfinite(t)) or np.any(t < lo) or np.any(t > hi):
-            raise ValueError(f"target must be finite and within [{lo.tolist()}, {hi.tolist()}], got "
-                             f"{t.tolist() if t.size < 20 else '...'}")
-        return x, t
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         """Stable-Baselines3-style: ``(action, None)`` for a ``Dict`` observation (single or batched).

@@ -4,6 +4,7 @@
   :func:`target_utilities`), in turn, or at random.
 * :func:`active_targets`: the training targets of the next search; all of them, except during a
   curriculum (:func:`target_rings`: the targets join in rings from their centre outwards).
+* :func:`approach_offsets`: where the policy aims, step by step, during an approach schedule.
 * :func:`propose_target`: active target proposal: the worst-predicted target of a grid over the env's
   range (:func:`proposal_grid`) joins the training targets.
 
@@ -20,8 +21,8 @@ import numpy as np
 
 from spmt_rl.spec import GoalEnvSpec
 
-__all__ = ["active_targets", "proposal_grid", "propose_target", "select_target", "target_rings", "target_scale",
-           "target_utilities"]
+__all__ = ["active_targets", "approach_offsets", "proposal_grid", "propose_target", "select_target", "target_rings",
+           "target_scale", "target_utilities"]
 
 #: ``predict(targets (m, T)) -> {"cost_mean": (m, H), ...}``: the current policy's predicted trajectories
 Predict = Callable[[np.ndarray], dict[str, np.ndarray]]
@@ -74,6 +75,16 @@ def active_targets(spec: GoalEnvSpec, targets: np.ndarray, curriculum: int, poli
         return np.arange(n)
     joins = np.floor(np.arange(rings) * curriculum / (rings - 1) + 0.5)  # halves round up
     return np.flatnonzero(joins[ring] <= policy_trials_done)
+
+
+def approach_offsets(config, target_dim: int) -> np.ndarray | None:
+    """`(H, T)` offset of the policy's aim from the target at each step of the horizon: the configuration's
+    ``approach_offset`` for its first ``approach_steps`` steps, 0 after; None without an approach schedule."""
+    if config.approach_offset is None:
+        return None
+    off = np.zeros((config.horizon, target_dim))
+    off[: config.approach_steps] = config.approach_offset
+    return off
 
 
 def target_utilities(state_covs: np.ndarray) -> np.ndarray:
