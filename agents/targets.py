@@ -30,18 +30,9 @@ Predict = Callable[[np.ndarray], dict[str, np.ndarray]]
 
 def proposal_grid(spec: GoalEnvSpec, per_coordinate: int) -> np.ndarray:
     """`(n, T)` candidate targets of ``target_proposal``: ``per_coordinate`` evenly spaced values per target
-    coordinate over ``[target_low, target_high]``, every combination the env admits
-    (:meth:`GoalEnvSpec.check_target`), in grid order."""
-    axes = [np.linspace(lo, hi, per_coordinate) for lo, hi in zip(spec.target_low, spec.target_high, strict=True)]
-    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, spec.target_dim)
-    keep = []
-    for g in grid:
-        try:
-            spec.check_target(g)
-        except ValueError:
-            continue
-        keep.append(g)
-    return np.array(keep, dtype=np.float64).reshape(-1, spec.target_dim)
+    coordinate over ``[target_low, target_high]``, every combination the env admits, in grid order
+    (:meth:`GoalEnvSpec.target_grid <spmt_rl.spec.GoalEnvSpec.target_grid>`)."""
+    return spec.target_grid(per_coordinate)
 
 
 def target_scale(spec: GoalEnvSpec, steps: int = 1) -> np.ndarray:

@@ -251,10 +251,24 @@ class GoalEnvSpec:
                 raise ValueError(error)
         return arr
 
+    def target_grid(self, per_coordinate: int) -> np.ndarray:
+        """`(m, T)` the admissible points (:meth:`check_target`) of a grid of ``per_coordinate`` evenly spaced values
+        per target coordinate over ``[target_low, target_high]``, in grid order."""
+        axes = [np.linspace(lo, hi, per_coordinate) for lo, hi in zip(self.target_low, self.target_high, strict=True)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, self.target_dim)
+        keep = []
+        for g in grid:
+            try:
+                self.check_target(g)
+            except ValueError:
+                continue
+            keep.append(g)
+        return np.array(keep, dtype=np.float64).reshape(-1, self.target_dim)
+
     def sample_targets(self, n: int, rng: np.random.Generator, grid: int = 9) -> np.ndarray:
         """`(n, T)` admissible targets (:meth:`check_target`), drawn with ``rng``: uniformly over the target
-        range, or, where the env's rule admits almost none of those (targets on a lattice, say), from a grid of
-        ``grid`` points per coordinate over the range (without repeats while it has enough points).
+        range, or, where the env's rule admits almost none of those (targets on a lattice, say), from
+        :meth:`target_grid` with ``grid`` points per coordinate (without repeats while it has enough points).
 
         Raises:
             ValueError: neither way finds ``n`` admissible targets.
@@ -268,15 +282,8 @@ class GoalEnvSpec:
             except ValueError:
                 continue
         if len(out) < n:
-            axes = [np.linspace(lo, hi, grid) for lo, hi in zip(self.target_low, self.target_high, strict=True)]
-            points = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, self.target_dim)
-            ok = []
-            for p in points:
-                try:
-                    ok.append(self.check_target(p))
-                except ValueError:
-                    continue
-            if not ok:
+            ok = self.target_grid(grid)
+            if not len(ok):
                 raise ValueError(f"no admissible target found in [{self.target_low.tolist()}, "
                                  f"{self.target_high.tolist()}] (check target_low, target_high and target_rule)")
             picks = rng.choice(len(ok), size=n - len(out), replace=n - len(out) > len(ok))
