@@ -29,7 +29,7 @@ import numpy as np
 from spmt_rl.rollout import PolicyFn, rollout
 
 from .protocols import GENERIC, Protocol, register_protocol
-from .results import run_summary, se95, write_results
+from .results import run_summary, se95, text_table, write_results
 
 __all__ = ["PROTOCOL", "SUCCESS_COST", "agent_policy", "evaluate_generic", "evaluate_targets", "report_generic",
            "sample_test_targets"]
@@ -185,9 +185,7 @@ def report_generic(rows: Sequence[dict[str, Any]], figure: Path | None = None) -
     lines = [(r["name"], str(r["seed"]), str(r["trials"]), f"{r['mean_cost_train']:.4f}",
               f"{100 * r['success_rate_train']:.0f} %", str(len(r["split"]["test"])), f"{r['mean_cost_test']:.4f}",
               f"{100 * r['success_rate_test']:.0f} %") for r in rows]
-    widths = [max(len(h), *(len(x[i]) for x in lines)) for i, h in enumerate(header)]
-    fmt = "  ".join(f"{{:<{w}}}" for w in widths)
-    return "\n".join([fmt.format(*header), *(fmt.format(*x) for x in lines)])
+    return text_table(header, lines)
 
 
 def _evaluate(run_dir: Path, agents: Sequence, env, preset: dict[str, Any], rollouts: int, seed: int) -> dict[str, Any]:

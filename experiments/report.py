@@ -14,6 +14,8 @@ import numpy as np
 
 from spmt_rl.agents import AgentConfig
 
+from .results import text_table
+
 __all__ = ["CRITERIA", "PAPER", "POOLED", "aggregate_seeds", "covered_mask", "judged_over", "report_table"]
 
 #: Expected and incurred cost per step at ``tau = -0.5`` m from the captions of Figure 4 of the paper.
@@ -236,24 +238,12 @@ def report_table(rows: Sequence[dict[str, Any]]) -> str:
             str(r.get("name", "")), fmt(r.get("expected_at_-0.5")), fmt(pe), fmt(r.get("incurred_at_-0.5")),
             fmt(pi), fmt(r.get("mean_cost_covered")), fmt(r.get("mean_cost_between")),
         ))  # fmt: skip
-    out = [_text_table(header, lines)]
+    out = [text_table(header, lines)]
     out.append("paper: Deisenroth & Fox, Fig. 4 captions (expected / incurred cost per step at tau = -0.5 m)")
     seeded = [r for r in rows if r.get("seed") is not None]
     if seeded:
         out += ["", _pooled_table(aggregate_seeds(seeded))]
     return "\n".join(out)
-
-
-def _text_table(header: Sequence[str], lines: Sequence[Sequence[str]]) -> str:
-    """Columns under a header and a rule: the first left-aligned, the others right-aligned."""
-    widths = [max(len(h), *(len(line[j]) for line in lines)) if lines else len(h) for j, h in enumerate(header)]
-
-    def join(cells) -> str:
-        return "  ".join(
-            c.ljust(w) if j == 0 else c.rjust(w) for j, (c, w) in enumerate(zip(cells, widths, strict=True))
-        )
-
-    return "\n".join([join(header), join(["-" * w for w in widths])] + [join(line) for line in lines])
 
 
 def _pooled_table(groups: Sequence[dict[str, Any]]) -> str:
@@ -276,7 +266,7 @@ def _pooled_table(groups: Sequence[dict[str, Any]]) -> str:
          span(g, "mean_cost_between"), span(g, "incurred_at_-0.5"), *(meets(g, label) for label, _, _ in CRITERIA))
         for g in groups
     ]  # fmt: skip
-    out = [_text_table(header, lines)]
+    out = [text_table(header, lines)]
     out.append(
         "pooled over seeds: mean [min, max]; covered: the test targets with |tau| up to the judged range in "
         "the column before (m; the paper's 1.2 unless the preset sets another); worst covered target: the largest "

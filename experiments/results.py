@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["HPARAMS_DIR", "Artifact", "run_summary", "se95", "write_hparams", "write_results"]
+__all__ = ["HPARAMS_DIR", "Artifact", "run_summary", "se95", "text_table", "write_hparams", "write_results"]
 
 #: The sub-directory of a run that holds its HParams entry (one per run: rewritten on re-evaluation).
 HPARAMS_DIR = "hparams"
@@ -131,3 +131,15 @@ def write_hparams(run_dir: Path, results: dict[str, Any]) -> None:
             w.file_writer.add_summary(summary, step)
         for k, v in metrics.items():
             w.add_scalar(k, v, step)
+
+
+def text_table(header: Sequence[str], lines: Sequence[Sequence[str]]) -> str:
+    """Columns under a header and a rule: the first left-aligned, the others right-aligned."""
+    widths = [max(len(h), *(len(line[j]) for line in lines)) if lines else len(h) for j, h in enumerate(header)]
+
+    def join(cells) -> str:
+        return "  ".join(
+            c.ljust(w) if j == 0 else c.rjust(w) for j, (c, w) in enumerate(zip(cells, widths, strict=True))
+        )
+
+    return "\n".join([join(header), join(["-" * w for w in widths])] + [join(line) for line in lines])
