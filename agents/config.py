@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from spmt_rl import _checks as check
+from spmt_rl.checker import spec_of
 from spmt_rl.spec import GoalEnvSpec
 
 from .policies import SQUASHES, check_increment, policy_class
@@ -144,14 +145,6 @@ class AgentConfig:
     threads: int | None = None
     compile: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
-
-
-def spec_of(env) -> GoalEnvSpec:
-    """The env's :class:`~spmt_rl.spec.GoalEnvSpec` (``env.unwrapped.goal_spec``); ``TypeError`` without one."""
-    spec = getattr(getattr(env, "unwrapped", env), "goal_spec", None)
-    if not isinstance(spec, GoalEnvSpec):
-        raise TypeError("env must expose unwrapped.goal_spec (a spmt_rl.spec.GoalEnvSpec)")
-    return spec
 
 
 def _positive(name: str, value) -> int:

@@ -94,8 +94,8 @@ class SPMTPILCO:
             raise TypeError(f"unknown agent settings {sorted(unknown)}; see AgentConfig")
         cfg = AgentConfig(training_targets=list(training_targets), target_cov=target_cov, policy=policy,
                           horizon=horizon, seed=seed, **config)  # fmt: skip
-        spec = spec_of(env)
         check_spaces(env, time_limit=False)  # the contract's parts that need no reset (the horizon is checked below)
+        spec = spec_of(env)
         self.config = check_config(cfg, env)
         self.env, self.spec = env, spec
         self.log_dir = Path(log_dir) if log_dir is not None else None

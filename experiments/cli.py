@@ -168,9 +168,10 @@ def _run(args: argparse.Namespace) -> int:
             if not args.targets:
                 raise ValueError("--env needs --targets: the training targets of your task")
             from .presets import env_preset
+            from .protocols import bare_env_id
 
             config = env_preset(args.env, args.targets, args.policy or "rbf", args.trials or 10)
-            name = "env-" + args.env.rsplit(":", 1)[-1]
+            name = "env-" + bare_env_id(args.env)
         elif args.targets is not None or args.policy is not None:
             raise ValueError("--targets and --policy go with --env; a preset has its own")
         else:

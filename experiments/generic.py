@@ -31,8 +31,7 @@ from spmt_rl.rollout import PolicyFn, rollout
 from .protocols import GENERIC, Protocol, register_protocol
 from .results import run_summary, se95, text_table, write_results
 
-__all__ = ["PROTOCOL", "SUCCESS_COST", "agent_policy", "evaluate_generic", "evaluate_targets", "report_generic",
-           "sample_test_targets"]
+__all__ = ["PROTOCOL", "SUCCESS_COST", "agent_policy", "evaluate_generic", "evaluate_targets", "report_generic"]
 
 log = logging.getLogger(__name__)
 
@@ -51,12 +50,6 @@ def agent_policy(agent) -> PolicyFn:
         return np.asarray(agent.act(np.asarray(states, dtype=np.float64), targets)).reshape(len(states), -1)
 
     return policy_fn
-
-
-def sample_test_targets(spec, n: int, seed: int) -> np.ndarray:
-    """`(n, T)` test targets the env admits, drawn over its target range with a generator seeded with ``seed``
-    (:meth:`~spmt_rl.spec.GoalEnvSpec.sample_targets`)."""
-    return spec.sample_targets(n, np.random.default_rng(seed))
 
 
 def evaluate_targets(agent, env, targets, rollouts: int = 100, seed: int = 0,
@@ -128,7 +121,7 @@ def evaluate_generic(run_dir: Path, agents: Sequence, env, preset: str | None, r
     spec = agent.spec
     test_seed = seed + 1 if test_seed is None else test_seed
     train = agent.training_targets
-    test = sample_test_targets(spec, test_targets, test_seed)
+    test = spec.sample_targets(test_targets, np.random.default_rng(test_seed))
     at_train = evaluate_targets(agent, env, train, rollouts, seed)
     at_test = evaluate_targets(agent, env, test, rollouts, seed + 2)
     res = run_summary(run_dir, agents, preset)

@@ -66,9 +66,9 @@ _CARTPOLE_SEARCH = dict(policy_iters=150, policy_restarts=1)
 # five targets: restarts in the first four policy trials, stalled searches end, and a beam of three policies
 # through the first eight, against the split and slow optima
 # (docs/history.md#the-slow-swing-up-of-experiment-1-seed-4)
-_FIVE_TARGET_SEARCH = dict(_CARTPOLE_SEARCH, restart_trials=4, policy_stall_rtol=1e-4, beam_size=3, beam_trials=8)
 #: the search of a task given by ``spmt-rl train --env`` (any policy): the five-target search without the beam
 TASK_SEARCH = dict(_CARTPOLE_SEARCH, restart_trials=4, policy_stall_rtol=1e-4)
+_FIVE_TARGET_SEARCH = dict(TASK_SEARCH, beam_size=3, beam_trials=8)
 # the search's propagation compiled with torch.compile (docs/results/benchmarks.md)
 _COMPILED = dict(compile=True)
 # each search shared by two one-thread processes, the targets split between them

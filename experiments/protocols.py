@@ -22,7 +22,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["GENERIC", "PROTOCOLS", "Protocol", "protocol_for", "protocol_named", "protocol_of", "register_protocol"]
+__all__ = ["GENERIC", "PROTOCOLS", "Protocol", "bare_env_id", "protocol_for", "protocol_named", "protocol_of",
+           "register_protocol"]
 
 #: the name of the goal-conditioned protocol, for envs without one of their own
 GENERIC = "goal-conditioned"
@@ -88,7 +89,7 @@ def _builtins() -> None:
         importlib.import_module(f"{__package__}.{module}")
 
 
-def _bare(env_id: str) -> str:
+def bare_env_id(env_id: str) -> str:
     """The env id without a ``module:`` prefix (Gymnasium's ``gym.make("module:Env-v0")``)."""
     return env_id.rsplit(":", 1)[-1]
 
@@ -96,7 +97,7 @@ def _bare(env_id: str) -> str:
 def protocol_for(env_id: str) -> Protocol:
     """The protocol of ``env_id``: its own where one is registered, else the goal-conditioned one."""
     _builtins()
-    return PROTOCOLS.get(_bare(env_id), _BY_NAME[GENERIC])
+    return PROTOCOLS.get(bare_env_id(env_id), _BY_NAME[GENERIC])
 
 
 def protocol_named(name: str) -> Protocol:
@@ -129,7 +130,7 @@ def report_rows(rows: Sequence[dict[str, Any]], figure: Path | None = None, **op
     Raises:
         ValueError: the rows come from runs of more than one protocol, or an option the protocol does not take.
     """
-    protocols = {protocol_of(r).name: protocol_of(r) for r in rows}
+    protocols = {p.name: p for p in map(protocol_of, rows)}
     if len(protocols) > 1:
         raise ValueError(f"report the runs of one protocol at a time: these directories hold {sorted(protocols)} runs")
     (protocol,) = protocols.values()

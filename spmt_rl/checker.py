@@ -22,19 +22,25 @@ from gymnasium import spaces
 
 from spmt_rl.spec import GoalEnvSpec
 
-__all__ = ["GoalEnvError", "check_goal_env", "check_spaces"]
+__all__ = ["GoalEnvError", "check_goal_env", "check_spaces", "spec_of"]
 
 
 class GoalEnvError(ValueError):
     """An env breaks the goal-conditioned contract; the message lists every problem found."""
 
 
-def _spec(env) -> GoalEnvSpec:
+def spec_of(env) -> GoalEnvSpec:
+    """The env's :class:`~spmt_rl.spec.GoalEnvSpec` (``env.unwrapped.goal_spec``); ``TypeError`` without one."""
     spec = getattr(getattr(env, "unwrapped", env), "goal_spec", None)
     if not isinstance(spec, GoalEnvSpec):
         raise TypeError("env must expose unwrapped.goal_spec (a spmt_rl.spec.GoalEnvSpec); found "
                         f"{type(spec).__name__}")
     return spec
+
+
+def _raise_if(problems: list[str]) -> None:
+    if problems:
+        raise GoalEnvError("the env breaks the goal-conditioned contract:\n- " + "\n- ".join(problems))
 
 
 def _space_problems(env, spec: GoalEnvSpec, time_limit: bool = True) -> list[str]:
@@ -74,9 +80,7 @@ def check_spaces(env, time_limit: bool = True) -> None:
         TypeError: the env has no ``goal_spec``.
         GoalEnvError: a problem, listed.
     """
-    problems = _space_problems(env, _spec(env), time_limit)
-    if problems:
-        raise GoalEnvError("the env breaks the goal-conditioned contract:\n- " + "\n- ".join(problems))
+    _raise_if(_space_problems(env, spec_of(env), time_limit))
 
 
 def check_goal_env(env, *, steps: int = 10, targets: int = 2, seed: int = 0, check_cost: bool = True,
@@ -100,12 +104,9 @@ def check_goal_env(env, *, steps: int = 10, targets: int = 2, seed: int = 0, che
         GoalEnvError: every problem found, listed (spaces first; the reset and step checks run only where
             the spaces are right).
     """
-    spec = _spec(env)
+    spec = spec_of(env)
     problems = _space_problems(env, spec)
-    if not problems:
-        problems = _episode_problems(env, spec, steps, targets, seed, check_cost, cost_atol)
-    if problems:
-        raise GoalEnvError("the env breaks the goal-conditioned contract:\n- " + "\n- ".join(problems))
+    _raise_if(problems or _episode_problems(env, spec, steps, targets, seed, check_cost, cost_atol))
 
 
 def _episode_problems(env, spec: GoalEnvSpec, steps: int, n_targets: int, seed: int, check_cost: bool,
