@@ -42,7 +42,7 @@ from spmt_rl.rollout import rollout
 from .generic import agent_policy
 from .presets import TEST_BLOCKS, TOWER_XY, TRAIN_BLOCKS, block_goal
 from .protocols import Protocol, register_protocol
-from .results import run_summary, se95, write_results
+from .results import run_summary, save_figure, se95, write_results
 
 __all__ = ["affine_extrapolation", "arm_report", "block_of", "distance_figure", "evaluate_arm", "pooled_arm_figure",
            "tower_test"]
@@ -289,9 +289,7 @@ def report_arm(rows: Sequence[dict], figure: Path | None = None) -> str:
     """:func:`arm_report` of arm runs' ``results.json``; with ``figure`` (a path), the paper's Figure 6 over
     seeds (:func:`pooled_arm_figure`) saved there."""
     if figure is not None:
-        figure.parent.mkdir(parents=True, exist_ok=True)
-        pooled_arm_figure(rows).savefig(figure)
-        log.info("figure: %s", figure)
+        save_figure(pooled_arm_figure(rows), figure)
     return arm_report(rows)
 
 

@@ -38,7 +38,7 @@ from .figures import comparison_figure, comparison_figure4, figure3, figure4, fi
 from .generic import agent_policy
 from .protocols import Protocol, register_protocol
 from .report import aggregate_seeds, covered_mask, judged_over, report_table
-from .results import run_summary, se95, write_results
+from .results import run_summary, save_figure, se95, write_results
 
 __all__ = [
     "GENERALISATION_ROLLOUTS",
@@ -372,9 +372,7 @@ def report_cartpole(rows: Sequence[dict[str, Any]], figure: Path | None = None, 
         rows = [judged_over(r, covered) for r in rows]
     for path, draw in ((figure, comparison_figure), (figure4, comparison_figure4)):
         if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            draw(aggregate_seeds(rows)).savefig(path)
-            log.info("figure: %s", path)
+            save_figure(draw(aggregate_seeds(rows)), path)
     return report_table(rows)
 
 

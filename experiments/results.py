@@ -8,6 +8,7 @@ one entry in TensorBoard's HParams dashboard (its configuration and final number
 from __future__ import annotations
 
 import json
+import logging
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -15,7 +16,10 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["HPARAMS_DIR", "Artifact", "run_summary", "se95", "text_table", "write_hparams", "write_results"]
+__all__ = ["HPARAMS_DIR", "Artifact", "run_summary", "save_figure", "se95", "text_table", "write_hparams",
+           "write_results"]
+
+log = logging.getLogger(__name__)
 
 #: The sub-directory of a run that holds its HParams entry (one per run: rewritten on re-evaluation).
 HPARAMS_DIR = "hparams"
@@ -143,3 +147,11 @@ def text_table(header: Sequence[str], lines: Sequence[Sequence[str]]) -> str:
         )
 
     return "\n".join([join(header), join(["-" * w for w in widths])] + [join(line) for line in lines])
+
+
+def save_figure(fig, path: Path) -> None:
+    """Save a report's matplotlib ``fig`` as ``path`` (PNG), its folder made where needed, and log where."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    log.info("figure: %s", path)
