@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install --upgrade pip
 	$(PIP) install torch==2.13.0
-	$(PIP) install -e '.[dev,sweep]'
+	$(PIP) install -e '.[dev,sweep,robotics]'
 	@# the C++ kernel of the GP's moment matching, built once per install (without a compiler: a warning)
 	$(PY) -c "from spmt_rl.moments import _kernel; _kernel.extension_available()"
 	touch $(STAMP)

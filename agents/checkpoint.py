@@ -150,7 +150,7 @@ def write_state(state: dict[str, Any], path: str | os.PathLike) -> None:
     payload = buf.getvalue()
     sealed = {"format": CHECKPOINT_FORMAT, "sha256": hashlib.sha256(payload).hexdigest(),
               "payload": torch.frombuffer(bytearray(payload), dtype=torch.uint8)}  # fmt: skip
-    tmp = path.with_name(path.name + ".tmp")
+    tmp, prev_tmp = path.with_name(path.name + ".tmp"), path.with_name(path.name + ".prev.tmp")
     try:
         torch.save(sealed, tmp)
         read_state(tmp)
@@ -160,12 +160,12 @@ def write_state(state: dict[str, Any], path: str | os.PathLike) -> None:
             except ValueError as e:
                 log.warning("not keeping %s as the previous checkpoint: %s", path, e)
             else:
-                prev, prev_tmp = previous_checkpoint(path), path.with_name(path.name + ".prev.tmp")
                 shutil.copyfile(path, prev_tmp)
-                os.replace(prev_tmp, prev)
+                os.replace(prev_tmp, previous_checkpoint(path))
         os.replace(tmp, path)
-    finally:
+    finally:  # a write that failed (a full disk, say) leaves neither half-written file behind
         tmp.unlink(missing_ok=True)
+        prev_tmp.unlink(missing_ok=True)
 
 
 def read_state(path: str | os.PathLike) -> dict[str, Any]:

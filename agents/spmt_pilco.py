@@ -27,7 +27,7 @@ from __future__ import annotations
 import logging
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -181,7 +181,17 @@ class SPMTPILCO:
         """Stable-Baselines3-style: ``(action, None)`` for a ``Dict`` observation (single or batched).
 
         The target is read from the observation's ``desired_goal``.
+
+        Raises:
+            ValueError: an observation that is not a dict with ``observation`` and ``desired_goal`` entries, and
+                every error of :meth:`act`.
         """
+        is_dict = isinstance(observation, Mapping)
+        missing = [k for k in ("observation", "desired_goal") if not is_dict or k not in observation]
+        if missing:
+            given = sorted(map(str, observation)) if is_dict else type(observation).__name__
+            raise ValueError(f"predict needs a dict observation with 'observation' and 'desired_goal' entries; "
+                             f"missing {missing}, given {given}")
         goal = np.asarray(observation["desired_goal"], dtype=np.float64)
         action = self.act(observation["observation"], self.spec.target_from_goal(goal))
         return action.astype(np.float32), None

@@ -14,10 +14,13 @@ from __future__ import annotations
 
 from gymnasium.envs.registration import register, registry
 
-__all__ = ["CARTPOLE_EPISODE_STEPS", "ENVIRONMENTS", "LYNX_ARM_EPISODE_STEPS", "register_envs"]
+__all__ = ["CARTPOLE_EPISODE_STEPS", "ENVIRONMENTS", "LYNX_ARM_EPISODE_STEPS", "MUJOCO_TASK_EPISODE_STEPS",
+           "register_envs"]
 
 CARTPOLE_EPISODE_STEPS = 40  #: 4 s at 10 Hz
 LYNX_ARM_EPISODE_STEPS = 10  #: 5 s at 2 Hz
+#: the wrapped community tasks' own episode length (FetchReach, FetchPush: 2 s; Reacher: 1 s)
+MUJOCO_TASK_EPISODE_STEPS = 50
 
 #: id -> keyword arguments of :func:`gymnasium.register`.
 ENVIRONMENTS: dict[str, dict] = {
@@ -30,6 +33,12 @@ ENVIRONMENTS: dict[str, dict] = {
         entry_point="spmt_rl.envs.lynx_arm:SPMTLynxArmEnv",
         max_episode_steps=LYNX_ARM_EPISODE_STEPS,
     ),
+    # the community's MuJoCo tasks through the adapter (the `robotics` extra)
+    **{
+        env_id: dict(entry_point=f"spmt_rl.envs.robotics:{factory}", max_episode_steps=MUJOCO_TASK_EPISODE_STEPS)
+        for env_id, factory in (("SPMTFetchReach-v4", "fetch_reach"), ("SPMTReacher-v5", "reacher"),
+                                ("SPMTFetchPush-v4", "fetch_push"))
+    },
 }
 
 

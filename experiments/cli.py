@@ -2,7 +2,7 @@
 
     spmt-rl train --preset cartpole-exp1 [--trials N] [--seed S] [--run-dir DIR]
     spmt-rl train --env [module:]ENV_ID --targets T [T ...] [--policy rbf] [--trials N] [--seed S]
-    spmt-rl evaluate RUN_DIR [--rollouts N] [--generalisation]
+    spmt-rl evaluate RUN_DIR [--rollouts N] [--generalisation] [--test-targets N]
     spmt-rl report RUN_OR_SWEEP_DIR... [--figure PNG] [--figure4 PNG] [--covered M]
     spmt-rl sweep [-m] [experiment=PRESET,...] [seed=...] [experiment.agent.FIELD=...] [hydra options]
 
@@ -127,6 +127,8 @@ def _parser() -> argparse.ArgumentParser:
                         "any other env 20)")
     e.add_argument("--generalisation", action="store_true",
                    help="cart-pole: also the paper's protocol (100 rollouts at -1.5, -1.4, ..., 1.5 m), figures")
+    e.add_argument("--test-targets", type=_positive, default=None, metavar="N",
+                   help="goal-conditioned protocol: test targets (default: the preset's, else 10)")
     r = sub.add_parser("report", help="cart-pole runs' results beside the paper's numbers, pooled over seeds "
                                       "(arm runs: per block and the tower test, pooled over seeds)")
     r.add_argument("run_dirs", type=Path, nargs="+", help="run directories, or sweep directories (every run below)")
@@ -189,6 +191,8 @@ def _run(args: argparse.Namespace) -> int:
         from .runs import evaluate
 
         options = {"generalisation": True} if args.generalisation else {}
+        if args.test_targets is not None:
+            options["test_targets"] = args.test_targets
         out = evaluate(args.run_dir, args.rollouts, **options)
         for tau, r in out.get("targets", {}).items():
             log.info(

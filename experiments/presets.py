@@ -38,6 +38,8 @@ class Preset:
         description: one line for ``spmt-rl train --help``.
         covered: the cart-pole's judged range: the "covered" results average over the test targets with
             ``|tau| <= covered`` m (the paper's claim is about 1.2 m).
+        evaluation: the experiment's own defaults for ``spmt-rl evaluate``: ``rollouts`` and the protocol's
+            options (the goal-conditioned protocol's ``test_targets``, say); given ones win.
     """
 
     env_id: str
@@ -47,6 +49,7 @@ class Preset:
     env_kwargs: dict = field(default_factory=dict)
     description: str = ""
     covered: float = 1.2
+    evaluation: dict = field(default_factory=dict)
 
 
 def block_goal(block: int, tower_xy=TOWER_XY, b: float = BLOCK_SIZE) -> tuple[float, float, float]:
@@ -61,6 +64,14 @@ def _xi(*diag: float) -> list[list[float]]:
 
 
 _FIVE = [[-1.0], [-0.5], [0.0], [0.5], [1.0]]
+#: FetchReach-v4's gripper start (m), the centre of the goals it draws (initial_gripper_xpos, rounded)
+FETCH_HOME = (1.3418, 0.7491, 0.5347)
+
+
+def _tetrahedron(centre, half: float) -> list[list[float]]:
+    """The four corners of a regular tetrahedron in the cube ``centre +- half``: targets that span 3-D space."""
+    corners = ((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1))
+    return [[round(c + half * v, 6) for c, v in zip(centre, corner, strict=True)] for corner in corners]
 # PILCO's cart-pole search: 150 L-BFGS iterations and one restart (docs/history.md#policy-search-settings)
 _CARTPOLE_SEARCH = dict(policy_iters=150, policy_restarts=1)
 # five targets: restarts in the first four policy trials, stalled searches end, and a beam of three policies
@@ -177,6 +188,14 @@ PRESETS: dict[str, Preset] = {
         "examples.goal_pendulum:GoalPendulum-v0",
         AgentConfig([[np.pi - 0.3], [np.pi], [np.pi + 0.3]], _xi(0, 0), num_basis=50, **TASK_SEARCH, threads=1),
         trials=10, description="a task of one's own: a pendulum held at a target angle in [pi - 0.4, pi + 0.4]",
+    ),
+    # the community's tasks through the adapter (spmt_rl.envs.robotics; the `robotics` extra)
+    "fetch-reach": Preset(
+        "SPMTFetchReach-v4",
+        AgentConfig(_tetrahedron(FETCH_HOME, 0.1), (0.05**2 * np.eye(3)).tolist(), policy="feedback",
+                    policy_iters=100, threads=1),
+        trials=3, evaluation={"rollouts": 1, "test_targets": 100},
+        description="FetchReach-v4: a proportional controller on the gripper's error, 4 targets, 3 episodes",
     ),
     "cartpole-tiny": Preset(
         "SPMTCartPole-v0",

@@ -56,10 +56,14 @@ def train(preset: str, run_dir: Path, trials: int | None = None, seed: int = 0, 
 
     Raises:
         ValueError: an unknown preset or setting, a setting out of range (checked before anything is
-            written), or ``run_dir`` holds a run of another preset, configuration, seed or overrides.
+            written), ``run_dir`` holds a run of another preset, configuration, seed or overrides, or it (or a
+            folder above it) is a file.
     """
     p = _preset(preset) if config is None else config
     run_dir = Path(run_dir)
+    file = next((d for d in (run_dir, *run_dir.parents) if d.exists() and not d.is_dir()), None)
+    if file is not None:
+        raise ValueError(f"the run directory {run_dir} cannot be made: {file} is a file")
     trials = p.trials if trials is None else trials
     if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
         raise ValueError(f"trials must be a positive integer, got {trials!r}")
@@ -209,7 +213,9 @@ def evaluate(run_dir: Path, rollouts: int | None = None, seed: int = EVAL_SEED, 
         run_dir: the run directory.
         rollouts: test rollouts (per target; arm: per block); default: the protocol's.
         seed: the test rollouts' seed.
-        options: the protocol's own options (the cart-pole's ``generalisation``, ``generalisation_rollouts``).
+        options: the protocol's own options (the cart-pole's ``generalisation``, ``generalisation_rollouts``; the
+            goal-conditioned protocol's ``test_targets``). The run's preset may set defaults of its own for these
+            and for ``rollouts`` (:attr:`~spmt_rl.experiments.presets.Preset.evaluation`).
 
     It runs on the run's own torch thread count (the agent's ``threads``, where set; restored after), as
     training did: the predicted costs depend on it at rounding level, so a run evaluated again, alone or
@@ -221,6 +227,9 @@ def evaluate(run_dir: Path, rollouts: int | None = None, seed: int = EVAL_SEED, 
     run_dir = Path(run_dir)
     preset = read_preset(run_dir)
     protocol = protocol_for(preset["env_id"])
+    own = dict(preset.get("evaluation") or {})  # the experiment's defaults; given options win
+    rollouts = own.pop("rollouts", None) if rollouts is None else rollouts
+    options = {**own, **{k: v for k, v in options.items() if v is not None}}
     protocol.check_options("evaluate", options)
     env = make_env(preset["env_id"], **(preset.get("env_kwargs") or {}))
     agents = load_agents(run_dir, env)

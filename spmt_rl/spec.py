@@ -222,12 +222,20 @@ class GoalEnvSpec:
         """``W / w^2`` `(D + 2A, D + 2A)`, the cost's exponent's weight (:func:`spmt_rl.cost.cost_matrix`)."""
         return cost_matrix(self.cost_weight, self.cost_width)
 
+    def _quad(self, state: np.ndarray, target: np.ndarray) -> np.ndarray:
+        diff = self.augment(state) - self.augment(self.target_state(target))
+        return np.einsum("...i,ij,...j->...", diff, self.cost_weight, diff)
+
     def cost(self, state: np.ndarray, target: np.ndarray) -> np.ndarray:
         """Saturating cost (:func:`spmt_rl.cost.saturating`) of states for targets (numpy, broadcasting):
         ``(..., D), (..., T) -> (...)``."""
-        diff = self.augment(state) - self.augment(self.target_state(target))
-        quad = np.einsum("...i,ij,...j->...", diff, self.cost_weight, diff)
-        return saturating(quad, self.cost_width)
+        return saturating(self._quad(state, target), self.cost_width)
+
+    def distance(self, state: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """The distance the cost saturates, ``sqrt((z - z*)^T W (z - z*))`` on the augmented state (a tip's
+        distance from its goal, for a cost that weighs the tip's coordinates by one):
+        ``(..., D), (..., T) -> (...)``."""
+        return np.sqrt(np.maximum(self._quad(state, target), 0.0))
 
     def check_target(self, target) -> np.ndarray:
         """Validate a target; return it as a float64 ``(T,)`` array.

@@ -128,6 +128,10 @@ PREDICT_CASES = [
     ({**OBS, "desired_goal": np.array([9.0, 0.6])}, "target"),
     ({**OBS, "desired_goal": np.array([np.nan, 0.6])}, "target"),
     ({**OBS, "observation": ["a", "b", "c", "d"]}, "arrays of numbers"),
+    ({"observation": np.zeros(4)}, r"missing \['desired_goal'\], given \['observation'\]"),
+    ({"desired_goal": np.zeros(2), "achieved_goal": np.zeros(2)},
+     r"missing \['observation'\], given \['achieved_goal', 'desired_goal'\]"),
+    (np.zeros(4), r"missing \['observation', 'desired_goal'\], given ndarray"),
 ]
 
 

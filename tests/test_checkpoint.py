@@ -171,3 +171,21 @@ def test_a_file_system_without_locks_warns_and_learns(small_agent, tmp_path, mon
     with pytest.warns(RuntimeWarning, match=r"could not lock run directory .*No locks available"):
         agent = small_agent(tmp_path).learn(n_trials=1)
     assert len(agent.rollouts) == 1 and (tmp_path / "checkpoint.pt").exists()
+
+
+def test_a_write_that_fails_on_a_full_disk_leaves_the_checkpoint_and_nothing_else(tmp_path, monkeypatch):
+    path = tmp_path / "checkpoint.pt"
+    write_state({"a": 1}, path)
+    write_state({"a": 2}, path)  # now checkpoint.pt (2) and checkpoint.prev.pt (1)
+    before = sorted(p.name for p in tmp_path.iterdir())
+
+    def full_disk(src, dst):
+        with open(dst, "wb") as f:  # a half-written copy, then the disk is full
+            f.write(b"half")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(checkpoint.shutil, "copyfile", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        write_state({"a": 3}, path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == before  # no checkpoint.pt.prev.tmp, no checkpoint.pt.tmp
+    assert read_state(path) == {"a": 2}

@@ -183,3 +183,11 @@ def test_independent_controllers_are_seeded_s_times_n_plus_i(tmp_path, seed):
     from spmt_rl.experiments.results import run_summary
 
     assert run_summary(run, agents, "cartpole-tiny-independent")["seed"] == seed  # the run's, not controller 0's
+
+
+def test_a_run_dir_that_is_a_file_is_one_line_with_status_2(tmp_path, capsys):
+    (tmp_path / "taken").write_text("not a directory")
+    for run in (tmp_path / "taken", tmp_path / "taken" / "below"):
+        assert main(["train", "--preset", "cartpole-tiny", "--run-dir", str(run), "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert err == f"spmt-rl train: error: the run directory {run} cannot be made: {tmp_path / 'taken'} is a file\n"

@@ -1,0 +1,214 @@
+"""Success rate against environment steps: SPMT-PILCO beside Stable-Baselines3's SAC (+ HER), same env, same goals.
+
+For a community task run through the adapter (``fetch-reach``: ``FetchReach-v4``), on the same machine in
+one run:
+
+* **SPMT-PILCO**: the preset, trained seed by seed in ``runs/<preset>-seed<S>`` (resumed where it
+  exists, as ``spmt-rl train`` does), its policy tested after every trial;
+* **SAC + HER**: ``stable_baselines3.SAC`` with ``HerReplayBuffer`` (``future`` goals, 4 per transition)
+  and ``MultiInputPolicy``, every other setting SB3's default, on the raw env (its own observation and
+  its 4-D action), tested at a list of step budgets.
+
+Both are tested on the same held-out goals: the ``--test-goals`` goals the env draws at resets seeded
+``--test-seed``, ``--test-seed + 1``, ... (by default those of the goal-conditioned protocol's
+evaluation, which no choice of the preset's settings saw), one episode each, success being the env's own
+``is_success`` after the last step. It writes ``results.json`` (every curve, the steps each method first
+reached ``--level`` success at, their ratio, SB3's version and settings, wall times) and a figure of
+success against steps (log scale) to ``--out``, and prints the table.
+
+Usage::
+
+    python benchmarks/robotics_vs_her.py [--seeds 1 2 3 4 5] [--her-seeds 1 2 3] [--her-budgets 500 1000 ...]
+                                         [--out runs/robotics/fetch-reach-vs-her]
+
+It needs the ``robotics`` and ``baselines`` extras (``pip install '.[robotics,baselines]'``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+log = logging.getLogger("robotics_vs_her")
+
+#: the goal-conditioned protocol's test goals: seed EVAL_SEED + 1 (experiments.generic)
+TEST_SEED = 12346
+#: the test rollouts' reset seeds are drawn from this one (as the protocol does)
+ROLLOUT_SEED = 12347
+BUDGETS = (250, 500, 1000, 2000, 3000, 5000, 7500, 10000, 15000, 20000)
+RAW_ENV = {"fetch-reach": "FetchReach-v4"}
+
+
+def pilco_curve(preset: str, seed: int, goals: np.ndarray, runs: Path) -> dict:
+    """Train the preset's run of ``seed`` trial by trial; its success on ``goals`` after each trial."""
+    from spmt_rl.experiments.generic import evaluate_targets
+    from spmt_rl.experiments.presets import PRESETS, make_env
+    from spmt_rl.experiments.runs import train
+
+    p = PRESETS[preset]
+    env = make_env(p.env_id, **p.env_kwargs)
+    run_dir = runs / f"{preset}-seed{seed}"
+    steps, success, distance, wall = [], [], [], []
+    start = time.perf_counter()
+    for k in range(1, p.trials + 1):
+        agent = train(preset, run_dir, trials=k, seed=seed, progress=False)
+        if len(agent.rollouts) != k:
+            raise SystemExit(f"{run_dir} holds a run of {len(agent.rollouts)} trials already; its curve needs "
+                             "a new run directory")
+        wall.append(time.perf_counter() - start)
+        res = evaluate_targets(agent, env, goals, rollouts=1, seed=ROLLOUT_SEED)
+        steps.append(int(sum(len(r["costs"]) for r in agent.rollouts)))
+        success.append(float(np.mean([r["success_rate"] for r in res])))
+        distance.append(float(np.mean([r["final_distance"] for r in res])))
+        log.info("PILCO seed %d, trial %d (%d steps): success %.0f %%, final distance %.4f m", seed, k, steps[-1],
+                 100 * success[-1], distance[-1])
+        start = time.perf_counter() - wall[-1]  # evaluation time is not training time
+    return {"seed": seed, "run_dir": str(run_dir), "steps": steps, "success": success,
+            "final_distance": distance, "train_wall_s": wall}
+
+
+def her_curve(env_id: str, seed: int, goals: np.ndarray, budgets, test_seed: int) -> dict:
+    """SAC + HER (SB3 defaults) on the raw env; its success on the same goals at each budget."""
+    import gymnasium as gym
+    import gymnasium_robotics
+    from stable_baselines3 import SAC, HerReplayBuffer
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    gym.register_envs(gymnasium_robotics)
+    env, test_env = gym.make(env_id), gym.make(env_id)
+
+    def success_rate(model) -> tuple[float, float]:
+        wins, dist = [], []
+        for k, goal in enumerate(goals):
+            obs, _ = test_env.reset(seed=test_seed + k)
+            assert np.allclose(obs["desired_goal"], goal), "the raw env drew another goal than the adapter's"
+            info = {}
+            for _ in range(test_env.spec.max_episode_steps):
+                action, _ = model.predict(obs, deterministic=True)
+                obs, _, terminated, truncated, info = test_env.step(action)
+                if terminated or truncated:
+                    break
+            wins.append(bool(info["is_success"]))
+            dist.append(float(np.linalg.norm(obs["achieved_goal"] - obs["desired_goal"])))
+        return float(np.mean(wins)), float(np.mean(dist))
+
+    class AtBudgets(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.rows, self.train_s, self._t = [], 0.0, time.perf_counter()
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps in budgets:
+                self.train_s += time.perf_counter() - self._t
+                s, d = success_rate(self.model)
+                self.rows.append((self.num_timesteps, s, d, self.train_s))
+                log.info("SAC+HER seed %d, %d steps: success %.0f %%, final distance %.4f m (%.0f s)", seed,
+                         self.num_timesteps, 100 * s, d, self.train_s)
+                self._t = time.perf_counter()
+            return True
+
+    model = SAC("MultiInputPolicy", env, replay_buffer_class=HerReplayBuffer,
+                replay_buffer_kwargs=dict(n_sampled_goal=4, goal_selection_strategy="future"), seed=seed, device="cpu")
+    cb = AtBudgets()
+    model.learn(total_timesteps=max(budgets), callback=cb)
+    steps, success, distance, wall = map(list, zip(*cb.rows, strict=True))
+    return {"seed": seed, "steps": steps, "success": success, "final_distance": distance, "train_wall_s": wall}
+
+
+def first_reaching(curve: dict, level: float) -> int | None:
+    """The fewest measured steps at which ``curve`` reached ``level`` success (None: never)."""
+    return next((s for s, r in zip(curve["steps"], curve["success"], strict=True) if r >= level), None)
+
+
+def figure(results: dict, path: Path) -> None:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.5, 4), tight_layout=True)
+    ax = fig.add_subplot()
+    methods = (("pilco", "SPMT-PILCO (feedback policy)", "C0"), ("her", "SAC + HER (SB3 defaults)", "C3"))
+    for key, label, colour in methods:
+        for i, c in enumerate(results[key]):
+            ax.plot(c["steps"], np.array(c["success"]) * 100, "o-", color=colour, alpha=0.6, ms=3,
+                    label=label if i == 0 else None)
+    ax.axhline(100 * results["level"], color="0.5", ls=":", lw=1)
+    ax.set_xscale("log")
+    ax.set_xlabel("environment steps (log scale)")
+    ax.set_ylabel(f"success on {results['test_goals']} held-out goals (%)")
+    ax.set_ylim(-3, 103)
+    ax.set_title(f"{results['env']}: success against experience, one line per seed")
+    ax.legend(loc="center right")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--preset", default="fetch-reach", choices=sorted(RAW_ENV))
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5], help="SPMT-PILCO training seeds")
+    ap.add_argument("--her-seeds", type=int, nargs="+", default=[1, 2, 3], help="SAC + HER seeds (none: skip)")
+    ap.add_argument("--her-budgets", type=int, nargs="+", default=list(BUDGETS))
+    ap.add_argument("--test-goals", type=int, default=100)
+    ap.add_argument("--test-seed", type=int, default=TEST_SEED)
+    ap.add_argument("--level", type=float, default=0.9, help="the success rate whose steps are compared")
+    ap.add_argument("--runs", type=Path, default=Path("runs"), help="where the SPMT-PILCO runs live")
+    ap.add_argument("--out", type=Path, default=Path("runs/robotics/fetch-reach-vs-her"))
+    ap.add_argument("--figure", type=Path, default=None, help="also save the figure here (e.g. under docs/figures/)")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
+    torch.set_num_threads(1)
+
+    from spmt_rl.experiments.presets import PRESETS, make_env
+
+    p = PRESETS[args.preset]
+    goals = make_env(p.env_id, **p.env_kwargs).unwrapped.draw_targets(args.test_goals, args.test_seed)
+    pilco = [pilco_curve(args.preset, s, goals, args.runs) for s in args.seeds]
+    her = [her_curve(RAW_ENV[args.preset], s, goals, set(args.her_budgets), args.test_seed) for s in args.her_seeds]
+
+    def steps_to(curves):
+        return [first_reaching(c, args.level) for c in curves]
+
+    reached_p, reached_h = steps_to(pilco), steps_to(her)
+    def med(xs):
+        return float(np.median(xs)) if xs and all(x is not None for x in xs) else None
+
+    import stable_baselines3
+
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    results = {
+        "env": RAW_ENV[args.preset], "preset": args.preset, "test_goals": args.test_goals, "test_seed": args.test_seed,
+        "level": args.level, "pilco": pilco, "her": her,
+        "pilco_steps_to_level": reached_p, "her_steps_to_level": reached_h,
+        "median_ratio_her_over_pilco": (med(reached_h) / med(reached_p)) if med(reached_h) and med(reached_p) else None,
+        "sb3": {"version": stable_baselines3.__version__, "algorithm": "SAC", "policy": "MultiInputPolicy",
+                "replay_buffer": "HerReplayBuffer(n_sampled_goal=4, goal_selection_strategy='future')",
+                "other_settings": "SB3 defaults", "device": "cpu", "torch_threads": 1},
+        "commit": commit, "machine": f"{platform.machine()}, one torch thread, {platform.platform()}",
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+    }  # fmt: skip
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "results.json").write_text(json.dumps(results, indent=2))
+    figure(results, args.out / "success_vs_steps.png")
+    if args.figure is not None:
+        figure(results, args.figure)
+    lines = [f"{'method':<12} {'seed':>4}  steps to {100 * args.level:.0f} %   success at each measured budget"]
+    for name, curves, reached in (("SPMT-PILCO", pilco, reached_p), ("SAC+HER", her, reached_h)):
+        for c, r in zip(curves, reached, strict=True):
+            pts = ", ".join(f"{s}: {100 * v:.0f}" for s, v in zip(c["steps"], c["success"], strict=True))
+            lines.append(f"{name:<12} {c['seed']:>4}  {str(r):>14}   {pts}")
+    lines.append(f"median steps to {100 * args.level:.0f} %: SPMT-PILCO {med(reached_p)}, SAC+HER {med(reached_h)}; "
+                 f"ratio {results['median_ratio_her_over_pilco']}")
+    sys.stdout.write("\n".join(lines) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
