@@ -21,7 +21,10 @@ Usage::
     python benchmarks/robotics_vs_her.py [--seeds 1 2 3 4 5] [--her-seeds 1 2 3] [--her-budgets 500 1000 ...]
                                          [--out runs/robotics/fetch-reach-vs-her]
 
-It needs the ``robotics`` and ``baselines`` extras (``pip install '.[robotics,baselines]'``).
+Every curve is kept in ``--out/curves/`` as it is finished, and a run started again skips the curves it
+finds there, so an interrupted benchmark loses at most the curve it was on, and curves can be run in
+parallel processes (``--seeds`` with no seeds runs only SAC + HER) and then pooled by a last run that finds
+them all. It needs the ``robotics`` and ``baselines`` extras (``pip install '.[robotics,baselines]'``).
 """
 
 from __future__ import annotations
@@ -153,8 +156,8 @@ def figure(results: dict, path: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default="fetch-reach", choices=sorted(RAW_ENV))
-    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5], help="SPMT-PILCO training seeds")
-    ap.add_argument("--her-seeds", type=int, nargs="+", default=[1, 2, 3], help="SAC + HER seeds (none: skip)")
+    ap.add_argument("--seeds", type=int, nargs="*", default=[1, 2, 3, 4, 5], help="SPMT-PILCO training seeds")
+    ap.add_argument("--her-seeds", type=int, nargs="*", default=[1, 2, 3], help="SAC + HER seeds (none: skip)")
     ap.add_argument("--her-budgets", type=int, nargs="+", default=list(BUDGETS))
     ap.add_argument("--test-goals", type=int, default=100)
     ap.add_argument("--test-seed", type=int, default=TEST_SEED)
@@ -170,8 +173,22 @@ def main(argv: list[str] | None = None) -> int:
 
     p = PRESETS[args.preset]
     goals = make_env(p.env_id, **p.env_kwargs).unwrapped.draw_targets(args.test_goals, args.test_seed)
-    pilco = [pilco_curve(args.preset, s, goals, args.runs) for s in args.seeds]
-    her = [her_curve(RAW_ENV[args.preset], s, goals, set(args.her_budgets), args.test_seed) for s in args.her_seeds]
+    def cached(name: str, make) -> dict:
+        path = args.out / "curves" / f"{name}.json"
+        if path.exists():
+            log.info("%s: kept from %s", name, path)
+            return json.loads(path.read_text())
+        curve = make()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(curve, indent=1))
+        return curve
+
+    pilco = [cached(f"pilco-seed{s}", lambda s=s: pilco_curve(args.preset, s, goals, args.runs)) for s in args.seeds]
+    her = [cached(f"her-seed{s}", lambda s=s: her_curve(RAW_ENV[args.preset], s, goals, set(args.her_budgets),
+                                                        args.test_seed)) for s in args.her_seeds]
+    if not pilco or not her:
+        log.info("curves kept in %s; run again with every seed to pool them", args.out / "curves")
+        return 0
 
     def steps_to(curves):
         return [first_reaching(c, args.level) for c in curves]
@@ -196,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     }  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(results, indent=2))
-    figure(results, args.out / "success_vs_steps.png")
+    figure(results, args.out / "figures" / "success_vs_steps.png")
     if args.figure is not None:
         figure(results, args.figure)
     lines = [f"{'method':<12} {'seed':>4}  steps to {100 * args.level:.0f} %   success at each measured budget"]

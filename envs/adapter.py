@@ -104,7 +104,10 @@ class GymGoalAdapter(gym.Env):
         target_rule: the env's rule within that range (:attr:`GoalEnvSpec.target_rule`), or None.
         start_mean, start_cov: the start-state distribution (default: estimated from ``probe_resets`` resets,
             with :data:`START_VARIANCE_FLOOR` added to the variances).
-        dt: the control period in seconds (default: the env's ``dt``).
+        dt: the env's step in seconds (default: the env's ``dt``).
+        action_repeat: env steps per step of the adapter, each with the same action (a slower controller: the
+            control period is ``action_repeat * dt``, and a horizon covers that many more env steps). The
+            registration's time limit counts the adapter's steps.
         probe_resets: resets that estimate what is not given; seeded ``probe_seed``, ``probe_seed + 1``, ...
         probe_seed: see ``probe_resets``.
 
@@ -139,6 +142,7 @@ class GymGoalAdapter(gym.Env):
         start_mean: Sequence[float] | None = None,
         start_cov: np.ndarray | None = None,
         dt: float | None = None,
+        action_repeat: int = 1,
         probe_resets: int = PROBE_RESETS,
         probe_seed: int = 0,
     ):
@@ -234,7 +238,10 @@ class GymGoalAdapter(gym.Env):
         if dt is None:
             dt = getattr(env.unwrapped, "dt", None)
             if dt is None:
-                raise ValueError("dt: the env has no dt attribute; state its control period in seconds")
+                raise ValueError("dt: the env has no dt attribute; state its step in seconds")
+        if isinstance(action_repeat, bool) or not isinstance(action_repeat, int) or action_repeat < 1:
+            raise ValueError(f"action_repeat must be a positive integer, got {action_repeat!r}")
+        self.action_repeat = action_repeat
         need_probe = start_mean is None or start_cov is None or target_low is None or target_high is None
         if need_probe:
             if int(probe_resets) < 2:
@@ -275,7 +282,7 @@ class GymGoalAdapter(gym.Env):
             action_names=tuple(f"action[{i}]" for i in self._actions), action_bound=high,
             target_names=target_names, target_embedding=E,
             target_offset=np.zeros(D) if target_offset is None else target_offset,
-            goal_to_target=np.eye(T), cost_weight=W, cost_width=float(cost_width), dt=float(dt),
+            goal_to_target=np.eye(T), cost_weight=W, cost_width=float(cost_width), dt=float(dt) * action_repeat,
             start_mean=start_mean, start_cov=start_cov, target_low=target_low, target_high=target_high,
             target_rule=target_rule,
         )  # fmt: skip
@@ -286,7 +293,6 @@ class GymGoalAdapter(gym.Env):
         bound = high.astype(act.dtype)
         self.action_space = spaces.Box(-bound, bound, (len(self._actions),), act.dtype)
         self.target = np.zeros(T)
-        self._raw = None
 
     # ----------------------------------------------------------------- reading the env
     def _state(self, obs: Observation) -> np.ndarray:
@@ -327,16 +333,21 @@ class GymGoalAdapter(gym.Env):
         if tau is not None and not np.allclose(self._target(obs), tau, rtol=1e-6, atol=1e-9):
             raise ValueError(f"set_target did not set the target: the env's observation shows "
                              f"{self._target(obs).tolist()} for the target {tau.tolist()}")
-        self._raw = obs
         return self._obs(obs), self._info(obs, dict(info))
 
     def step(self, action):
+        """One control period: ``action_repeat`` env steps with ``action`` (fewer where the env's episode ends
+        first); ``info["env_reward"]`` is the env's reward summed over them, the rest of ``info`` the last one's."""
         a = self._action_template.copy()
         a[list(self._actions)] = np.asarray(action, dtype=a.dtype).reshape(-1)
-        obs, reward, terminated, truncated, info = self.env.step(a)
-        self._raw = obs
+        total = 0.0
+        for _ in range(self.action_repeat):
+            obs, reward, terminated, truncated, info = self.env.step(a)
+            total += float(reward)
+            if terminated or truncated:
+                break
         info = self._info(obs, dict(info))
-        info["env_reward"] = float(reward)
+        info["env_reward"] = total
         return self._obs(obs), -info["cost"], terminated, truncated, info
 
     def render(self):

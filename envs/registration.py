@@ -15,12 +15,14 @@ from __future__ import annotations
 from gymnasium.envs.registration import register, registry
 
 __all__ = ["CARTPOLE_EPISODE_STEPS", "ENVIRONMENTS", "LYNX_ARM_EPISODE_STEPS", "MUJOCO_TASK_EPISODE_STEPS",
-           "register_envs"]
+           "REACHER_EPISODE_STEPS", "register_envs"]
 
 CARTPOLE_EPISODE_STEPS = 40  #: 4 s at 10 Hz
 LYNX_ARM_EPISODE_STEPS = 10  #: 5 s at 2 Hz
 #: the wrapped community tasks' own episode length (FetchReach, FetchPush: 2 s; Reacher: 1 s)
 MUJOCO_TASK_EPISODE_STEPS = 50
+#: Reacher-v5's 50 steps of 0.02 s, controlled at 25 Hz (two env steps per step of the adapter)
+REACHER_EPISODE_STEPS = 25
 
 #: id -> keyword arguments of :func:`gymnasium.register`.
 ENVIRONMENTS: dict[str, dict] = {
@@ -36,9 +38,9 @@ ENVIRONMENTS: dict[str, dict] = {
     # the community's MuJoCo tasks through the adapter (the `robotics` extra)
     **{
         env_id: dict(entry_point=f"spmt_rl.envs.robotics:{factory}", max_episode_steps=MUJOCO_TASK_EPISODE_STEPS)
-        for env_id, factory in (("SPMTFetchReach-v4", "fetch_reach"), ("SPMTReacher-v5", "reacher"),
-                                ("SPMTFetchPush-v4", "fetch_push"))
+        for env_id, factory in (("SPMTFetchReach-v4", "fetch_reach"), ("SPMTFetchPush-v4", "fetch_push"))
     },
+    "SPMTReacher-v5": dict(entry_point="spmt_rl.envs.robotics:reacher", max_episode_steps=REACHER_EPISODE_STEPS),
 }
 
 

@@ -4,7 +4,7 @@
   action its displacement (the gripper's own opening is held), the target the env's ``desired_goal``.
 * ``SPMTReacher-v5``: Gymnasium's ``Reacher-v5``, a torque-driven two-link arm. The state is the two joint
   angles, their velocities and the fingertip's position; the target is the fingertip's goal, set by
-  moving the env's target body.
+  moving the env's target body. The torques change at 25 Hz, every other step of the env.
 * ``SPMTFetchPush-v4``: Gymnasium-Robotics' ``FetchPush-v4``. The state is the gripper's and the block's
   positions, the target the block's goal; the cost weighs the block's distance from its goal and,
   less, the gripper's distance from the block (the gripper has to reach the block before it can push).
@@ -86,11 +86,13 @@ def _reacher_goal(env, target: np.ndarray):
     return env._get_obs()
 
 
-def reacher(cost_width: float = 0.05, **kwargs) -> GymGoalAdapter:
+def reacher(cost_width: float = 0.05, action_repeat: int = 2, **kwargs) -> GymGoalAdapter:
     """``Reacher-v5`` through the adapter (see the module docstring); ``kwargs`` go to ``gym.make``.
 
     The target is read from the observation's target entries (4, 5); the cost is the saturating cost of the
-    fingertip's distance from it.
+    fingertip's distance from it. The torque is set every ``action_repeat`` env steps (25 Hz by default, so the
+    registration's 25 steps are the env's 50); with another ``action_repeat`` pass ``max_episode_steps=50 //
+    action_repeat`` to ``gym.make`` too.
     """
     env = _make("Reacher-v5", **kwargs)
     names = ("q1", "q2", "q1_dot", "q2_dot", "tip_x", "tip_y")
@@ -98,6 +100,7 @@ def reacher(cost_width: float = 0.05, **kwargs) -> GymGoalAdapter:
         env, state=_reacher_state, state_names=names, angles=("q1", "q2"),
         target=[4, 5], target_names=("goal_x", "goal_y"), target_embedding={"tip_x": "goal_x", "tip_y": "goal_y"},
         cost_weight={"tip_x": 1.0, "tip_y": 1.0}, cost_width=cost_width, set_target=_reacher_goal,
+        action_repeat=action_repeat,
         target_low=[-REACHER_RADIUS] * 2, target_high=[REACHER_RADIUS] * 2, target_rule=reacher_rule,
     )  # fmt: skip
 

@@ -197,6 +197,13 @@ PRESETS: dict[str, Preset] = {
         trials=3, evaluation={"rollouts": 1, "test_targets": 100},
         description="FetchReach-v4: a proportional controller on the gripper's error, 4 targets, 3 episodes",
     ),
+    "fetch-reach-affine": Preset(
+        "SPMTFetchReach-v4",
+        AgentConfig(_tetrahedron(FETCH_HOME, 0.1), (0.05**2 * np.eye(3)).tolist(), policy="affine",
+                    policy_iters=100, threads=1),
+        trials=10, evaluation={"rollouts": 1, "test_targets": 100},
+        description="fetch-reach with the paper's affine policy instead, 10 episodes (the ablation)",
+    ),
     "cartpole-tiny": Preset(
         "SPMTCartPole-v0",
         AgentConfig([[-0.5], [0.5]], _xi(0, 0, 0, 0), horizon=10, num_basis=10, policy_iters=5, gp_iters=30),

@@ -125,6 +125,20 @@ def test_reset_without_a_target_tests_the_goal_the_env_draws_and_draw_targets_is
     assert a.shape == (5, 2) and len(np.unique(a[:, 0])) == 5
 
 
+def test_action_repeat_steps_the_env_that_often_with_one_action():
+    once, twice = point_mass(), point_mass(action_repeat=2)
+    assert twice.goal_spec.dt == 2 * once.goal_spec.dt
+    for env in (once, twice):
+        env.reset(seed=0, options={"target": [0.5, 0.5]})
+    a = np.array([1.0, -0.5], np.float32)
+    rewards = [once.step(a)[4]["env_reward"] for _ in range(2)]
+    obs, _, _, _, info = twice.step(a)
+    np.testing.assert_allclose(obs["observation"], once.env.unwrapped.s, rtol=0, atol=0)
+    assert info["env_reward"] == pytest.approx(sum(rewards), rel=1e-12)  # summed over the repeats
+    with pytest.raises(ValueError, match="action_repeat must be a positive integer"):
+        point_mass(action_repeat=0)
+
+
 def test_an_env_that_cannot_be_told_a_target_says_so():
     env = point_mass(set_target=None)
     env.reset(seed=0)  # its own goals still work
@@ -268,3 +282,44 @@ def test_the_checker_still_catches_an_adapter_whose_cost_is_not_its_specs():
     env._info = lambda obs, info: {**info, "cost": 0.0, "state": env._state(obs)}
     with pytest.raises(GoalEnvError, match="info\\['cost'\\] disagrees"):
         check_goal_env(env)
+
+
+@needs_robotics
+def test_the_guides_fetch_reach_snippet_runs_and_is_at_most_twenty_lines(monkeypatch):
+    import re
+    from pathlib import Path
+
+    guide = (Path(__file__).resolve().parents[1] / "docs" / "guide" / "new-task.md").read_text()
+    after = guide[guide.index("**FetchReach in seventeen lines.**"):]
+    code = re.search(r"```python\n(.*?)```", after, re.DOTALL).group(1)
+    lines = [ln for ln in code.splitlines() if ln.strip() and not ln.strip().startswith("#")]
+    assert len(lines) <= 20 and "learn(3)" in code
+    learned = []
+    monkeypatch.setattr(SPMTPILCO, "learn", lambda self, n, callback=None: learned.append(n) or self)
+    namespace: dict = {}
+    exec(compile(code, "new-task.md", "exec"), namespace)  # the snippet as a user runs it (learning skipped)
+    env = namespace["env"]
+    check_goal_env(env)  # the time limit is the wrapped env's
+    assert learned == [3] and namespace["agent"].spec.target_dim == 3
+
+
+@needs_robotics
+def test_the_fetch_reach_preset_trains_and_is_tested_on_the_goals_the_env_draws(tmp_path):
+    import json
+
+    from spmt_rl.experiments.cli import main
+    from spmt_rl.experiments.presets import PRESETS
+
+    run = tmp_path / "fetch"
+    assert PRESETS["fetch-reach"].evaluation == {"rollouts": 1, "test_targets": 100}
+    assert main(["train", "--preset", "fetch-reach", "--trials", "1", "--run-dir", str(run),
+                 "--no-progress"]) == 0
+    assert main(["evaluate", str(run), "--test-targets", "4"]) == 0  # the preset's one rollout per goal
+    res = json.loads((run / "results.json").read_text())
+    assert res["split"]["test_from"].startswith("the goals the env draws itself")
+    env = gym.make("SPMTFetchReach-v4")
+    np.testing.assert_array_equal(res["split"]["test"], env.unwrapped.draw_targets(4, res["test_target_seed"]))
+    assert res["rollouts_per_target"] == 1 and len(res["test_targets"]) == 4
+    for r in res["test_targets"]:
+        assert 0 <= r["final_distance"] < 0.5 and r["success_rate"] in (0.0, 1.0)
+    assert res["final_distance_test"] == pytest.approx(np.mean([r["final_distance"] for r in res["test_targets"]]))
