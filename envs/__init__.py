@@ -6,13 +6,9 @@
   observed by a simulated depth camera.
 * ``SPMTFetchReach-v4``, ``SPMTReacher-v5``, ``SPMTFetchPush-v4`` (:mod:`spmt_rl.envs.robotics`, the
   ``robotics`` extra): the community's MuJoCo tasks, each through :class:`GymGoalAdapter`
-  (:mod:`spmt_rl.envs.adapter`), which makes any Gymnasium env with ``Box`` spaces a goal-conditioned task.
+  (``from spmt_rl.envs.adapter import GymGoalAdapter``), which makes any Gymnasium env with ``Box`` spaces a goal-conditioned task.
 
 ``import spmt_rl`` registers them all (:mod:`spmt_rl.envs.registration`, where their ids, entry points and
 episode lengths are stated). Each env describes itself to a
 learner through ``env.unwrapped.goal_spec`` (:class:`spmt_rl.spec.GoalEnvSpec`).
 """
-
-from .adapter import GymGoalAdapter
-
-__all__ = ["GymGoalAdapter"]

@@ -64,6 +64,8 @@ def _xi(*diag: float) -> list[list[float]]:
 
 
 _FIVE = [[-1.0], [-0.5], [0.0], [0.5], [1.0]]
+#: fingertip targets in Reacher-v5's disc of radius 0.2 m (m), spread over its four quadrants
+_REACHER_TARGETS = [[0.1, 0.1], [-0.1, 0.1], [0.0, -0.15], [0.15, -0.05], [-0.12, -0.08]]
 #: FetchReach-v4's gripper start (m), the centre of the goals it draws (initial_gripper_xpos, rounded)
 FETCH_HOME = (1.3418, 0.7491, 0.5347)
 
@@ -203,6 +205,12 @@ PRESETS: dict[str, Preset] = {
                     policy_iters=100, threads=1),
         trials=10, evaluation={"rollouts": 1, "test_targets": 100},
         description="fetch-reach with the paper's affine policy instead, 10 episodes (the ablation)",
+    ),
+    "reacher": Preset(
+        "SPMTReacher-v5",
+        AgentConfig(_REACHER_TARGETS, _xi(0, 0, 0, 0, 0.03**2, 0.03**2), num_basis=50, **TASK_SEARCH, threads=1),
+        trials=30, evaluation={"rollouts": 1, "test_targets": 100},
+        description="Reacher-v5: the fingertip to 5 targets in the disc, RBF policy on the joint angles and velocities",
     ),
     "cartpole-tiny": Preset(
         "SPMTCartPole-v0",

@@ -17,6 +17,8 @@ import spmt_rl  # noqa: F401  (registers the envs)
 from spmt_rl import GoalEnvError, check_goal_env
 from spmt_rl.agents import SPMTPILCO
 from spmt_rl.envs.adapter import START_VARIANCE_FLOOR, GymGoalAdapter
+from spmt_rl.experiments.generic import agent_policy
+from spmt_rl.rollout import rollout
 
 ROBOTICS = importlib.util.find_spec("gymnasium_robotics") is not None and importlib.util.find_spec("mujoco") is not None
 needs_robotics = pytest.mark.skipif(not ROBOTICS, reason="needs the robotics extra: pip install 'spmt-rl[robotics]'")
@@ -212,7 +214,9 @@ def test_an_env_without_dt_needs_it_stated():
                        cost_width=1, target_low=[-1, -1], target_high=[1, 1])
 
 
-def test_the_agent_learns_an_adapted_env_with_no_code_of_its_own():
+def test_the_agent_learns_an_adapted_env_with_no_code_of_its_own(tmp_path):
+    from spmt_rl.experiments.generic import evaluate_generic
+
     env = point_mass()
     agent = SPMTPILCO(env, training_targets=[[0.5, 0.5], [-0.5, 0.0]], policy="feedback", policy_iters=5,
                       horizon=8, gp_iters=20, random_rollouts=1, seed=0, progress=False).learn(2)
@@ -220,6 +224,14 @@ def test_the_agent_learns_an_adapted_env_with_no_code_of_its_own():
     action, _ = agent.predict(obs)
     assert action.shape == (2,) and np.all(np.abs(action) <= 1)
     assert np.isfinite(agent.history[-1]["cost_sum"])
+    # the goal-conditioned protocol tests it on the goals the env draws itself, and reports the final distance
+    res = evaluate_generic(tmp_path, [agent], env, None, rollouts=1, seed=0, test_targets=3)
+    np.testing.assert_array_equal(res["split"]["test"], env.draw_targets(3, 1))
+    assert res["split"]["test_from"].startswith("the goals the env draws itself")
+    for r in res["test_targets"]:
+        ep = rollout(env, agent_policy(agent), r["target"], 8, seed=None)  # any rollout: distance is the spec's
+        assert ep.final_info["distance"] == pytest.approx(env.goal_spec.distance(ep.final_info["state"], r["target"]))
+        assert 0 <= r["final_distance"] < 3
 
 
 # --------------------------------------------------------------------------- the community's tasks
@@ -303,6 +315,7 @@ def test_the_guides_fetch_reach_snippet_runs_and_is_at_most_twenty_lines(monkeyp
     assert learned == [3] and namespace["agent"].spec.target_dim == 3
 
 
+@pytest.mark.slow
 @needs_robotics
 def test_the_fetch_reach_preset_trains_and_is_tested_on_the_goals_the_env_draws(tmp_path):
     import json
