@@ -5,8 +5,9 @@
 * ``SPMTLynxArm-v0`` (:mod:`spmt_rl.envs.lynx_arm`): a PyBullet low-cost arm stacking foam blocks,
   observed by a simulated depth camera.
 * ``SPMTFetchReach-v4``, ``SPMTReacher-v5``, ``SPMTFetchPush-v4`` (:mod:`spmt_rl.envs.robotics`, the
-  ``robotics`` extra): the community's MuJoCo tasks, each through :class:`GymGoalAdapter`
-  (``from spmt_rl.envs.adapter import GymGoalAdapter``), which makes any Gymnasium env with ``Box`` spaces a goal-conditioned task.
+  ``robotics`` extra): the community's MuJoCo tasks, each through
+  :class:`~spmt_rl.envs.adapter.GymGoalAdapter`, which makes any Gymnasium env with ``Box`` spaces a
+  goal-conditioned task.
 
 ``import spmt_rl`` registers them all (:mod:`spmt_rl.envs.registration`, where their ids, entry points and
 episode lengths are stated). Each env describes itself to a
