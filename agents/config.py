@@ -7,6 +7,7 @@ normalised; :func:`check_act_inputs` is the one check of what the agent is asked
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -19,7 +20,8 @@ from spmt_rl.spec import GoalEnvSpec
 from .policies import SQUASHES, check_increment, policy_class
 from .targets import proposal_grid
 
-__all__ = ["TARGET_PROPOSALS", "TARGET_STRATEGIES", "AgentConfig", "check_act_inputs", "check_config", "spec_of"]
+__all__ = ["TARGET_PROPOSALS", "TARGET_STRATEGIES", "AgentConfig", "check_act_inputs", "check_config",
+           "observation_parts", "spec_of"]
 
 TARGET_STRATEGIES = ("utility", "round_robin", "random")
 TARGET_PROPOSALS = (None, "worst_predicted")
@@ -260,3 +262,15 @@ def check_act_inputs(spec: GoalEnvSpec, cfg: AgentConfig, state, target) -> tupl
         raise ValueError(f"target must be finite and within [{lo.tolist()}, {hi.tolist()}], got "
                          f"{t.tolist() if t.size < 20 else '...'}")
     return x, t
+
+
+def observation_parts(observation) -> tuple[object, np.ndarray]:
+    """``(state, desired_goal)`` of a ``Dict`` observation (single or batched), the goal as float64; ``ValueError``
+    naming the missing entries and the ones given, for anything else."""
+    is_dict = isinstance(observation, Mapping)
+    missing = [k for k in ("observation", "desired_goal") if not is_dict or k not in observation]
+    if missing:
+        given = sorted(map(str, observation)) if is_dict else type(observation).__name__
+        raise ValueError(f"predict needs a dict observation with 'observation' and 'desired_goal' entries; "
+                         f"missing {missing}, given {given}")
+    return observation["observation"], np.asarray(observation["desired_goal"], dtype=np.float64)

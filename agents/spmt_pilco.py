@@ -27,7 +27,7 @@ from __future__ import annotations
 import logging
 import os
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -44,7 +44,7 @@ from spmt_rl.rollout import rollout
 from . import targets as tg
 from .callbacks import CheckpointCallback, ProgressCallback, TensorBoardCallback
 from .checkpoint import hold_run_dir, previous_checkpoint, read_checkpoint, restore_agent, save_checkpoint
-from .config import AgentConfig, check_act_inputs, check_config, spec_of
+from .config import AgentConfig, check_act_inputs, check_config, observation_parts, spec_of
 from .model_health import check_definite, stabilise_model
 from .policies import Policy, PolicyFeatures, make_policy
 from .propagation import Propagator, Trajectory
@@ -186,14 +186,8 @@ class SPMTPILCO:
             ValueError: an observation that is not a dict with ``observation`` and ``desired_goal`` entries, and
                 every error of :meth:`act`.
         """
-        is_dict = isinstance(observation, Mapping)
-        missing = [k for k in ("observation", "desired_goal") if not is_dict or k not in observation]
-        if missing:
-            given = sorted(map(str, observation)) if is_dict else type(observation).__name__
-            raise ValueError(f"predict needs a dict observation with 'observation' and 'desired_goal' entries; "
-                             f"missing {missing}, given {given}")
-        goal = np.asarray(observation["desired_goal"], dtype=np.float64)
-        action = self.act(observation["observation"], self.spec.target_from_goal(goal))
+        state, goal = observation_parts(observation)
+        action = self.act(state, self.spec.target_from_goal(goal))
         return action.astype(np.float32), None
 
     def predict_trajectory(self, target, start_mean=None, start_cov=None) -> dict[str, np.ndarray]:

@@ -8,7 +8,7 @@ the agent's default; ``horizon=None`` is the env's time limit). Paper section 5.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -113,6 +113,13 @@ _APPROACH = dict(approach_offset=[0.0, 0.0, 0.03], approach_steps=2)
 _FEEDBACK = dict(_ARM_RANDOM5, policy="feedback", policy_increment=1.0, **dict(_APPROACH, approach_steps=3))
 
 
+# FetchReach: the feedback policy, four targets spanning the goal cube; tested, as its community tests it, on
+# one episode at each of 100 goals the env draws itself
+_FETCH_REACH = AgentConfig(_tetrahedron(FETCH_HOME, 0.1), _xi(0.05**2, 0.05**2, 0.05**2), policy="feedback",
+                           policy_iters=100, threads=1)
+_DRAWN_GOALS = {"rollouts": 1, "test_targets": 100}
+
+
 PRESETS: dict[str, Preset] = {
     "cartpole-single": Preset(
         "SPMTCartPole-v0", AgentConfig([[0.0]], _xi(0, 0, 0, 0), **_CARTPOLE_SEARCH, **_COMPILED), trials=15,
@@ -193,23 +200,17 @@ PRESETS: dict[str, Preset] = {
     ),
     # the community's tasks through the adapter (spmt_rl.envs.robotics; the `robotics` extra)
     "fetch-reach": Preset(
-        "SPMTFetchReach-v4",
-        AgentConfig(_tetrahedron(FETCH_HOME, 0.1), (0.05**2 * np.eye(3)).tolist(), policy="feedback",
-                    policy_iters=100, threads=1),
-        trials=3, evaluation={"rollouts": 1, "test_targets": 100},
+        "SPMTFetchReach-v4", _FETCH_REACH, trials=3, evaluation=_DRAWN_GOALS,
         description="FetchReach-v4: a proportional controller on the gripper's error, 4 targets, 3 episodes",
     ),
     "fetch-reach-affine": Preset(
-        "SPMTFetchReach-v4",
-        AgentConfig(_tetrahedron(FETCH_HOME, 0.1), (0.05**2 * np.eye(3)).tolist(), policy="affine",
-                    policy_iters=100, threads=1),
-        trials=10, evaluation={"rollouts": 1, "test_targets": 100},
+        "SPMTFetchReach-v4", replace(_FETCH_REACH, policy="affine"), trials=10, evaluation=_DRAWN_GOALS,
         description="fetch-reach with the paper's affine policy instead, 10 episodes (the ablation)",
     ),
     "reacher": Preset(
         "SPMTReacher-v5",
         AgentConfig(_REACHER_TARGETS, _xi(0, 0, 0, 0, 0.03**2, 0.03**2), num_basis=50, **TASK_SEARCH, threads=1),
-        trials=30, evaluation={"rollouts": 1, "test_targets": 100},
+        trials=30, evaluation=_DRAWN_GOALS,
         description="Reacher-v5: the fingertip to 5 targets in the disc, RBF policy on the joint angles and velocities",
     ),
     "cartpole-tiny": Preset(
