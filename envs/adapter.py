@@ -224,9 +224,12 @@ class GymGoalAdapter(gym.Env):
         if not (np.all(np.isfinite(high)) and np.allclose(low, -high) and np.all(high > 0)):
             raise ValueError(f"the driven action entries {list(self._actions)} must have finite symmetric bounds "
                              f"[-u_max, u_max], got [{low.tolist()}, {high.tolist()}]")
-        self._action_template = np.full(act.shape, float(action_fill), dtype=act.dtype)
-        if not act.contains(self._action_template.clip(act.low, act.high)) or not np.isfinite(action_fill):
-            raise ValueError(f"action_fill must be finite, got {action_fill}")
+        held = [i for i in range(act.shape[0]) if i not in self._actions]
+        fill = float(action_fill)
+        if not np.isfinite(fill) or any(not act.low[i] <= fill <= act.high[i] for i in held):
+            raise ValueError(f"action_fill must be finite and within the bounds of the held action entries {held}, "
+                             f"got {action_fill}")
+        self._action_template = np.full(act.shape, fill, dtype=act.dtype)
 
         # --- how a target is set
         if set_target is not None and not (callable(set_target) or isinstance(set_target, str)):

@@ -167,6 +167,8 @@ def test_a_hook_that_does_not_set_the_target_is_caught():
     (dict(target=[4, 6]), r"target \[6\] out of range"),
     (dict(target="desired_goal"), "needs a GoalEnv"),
     (dict(actions=[0, 3]), r"actions \[3\] out of range"),
+    (dict(action_fill=2.0), r"action_fill must be finite and within the bounds of the held action entries \[2\]"),
+    (dict(action_fill=float("nan")), "action_fill must be finite"),
     (dict(state_names=("x", "y")), "state_names names 2 entries, the state has 4"),
     (dict(target_names=("g",)), "target_names names 1 coordinates, the target has 2"),
 ])  # fmt: skip
