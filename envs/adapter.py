@@ -249,12 +249,7 @@ class GymGoalAdapter(gym.Env):
         if need_probe:
             if int(probe_resets) < 2:
                 raise ValueError(f"probe_resets must be at least 2, got {probe_resets}")
-            states, goals = [], []
-            for k in range(int(probe_resets)):
-                obs, _ = env.reset(seed=int(probe_seed) + k)
-                states.append(self._state(obs))
-                goals.append(self._target(obs))
-            states, goals = np.array(states), np.array(goals)
+            states, goals = self._resets(int(probe_resets), int(probe_seed))
             if start_mean is None:
                 start_mean = states.mean(0)
             if start_cov is None:
@@ -275,10 +270,6 @@ class GymGoalAdapter(gym.Env):
             if W.shape != (D + 2 * A, D + 2 * A):
                 raise ValueError(f"cost_weight must be a ({D + 2 * A}, {D + 2 * A}) matrix on the augmented state "
                                  f"{names}, got shape {W.shape}")
-        tol = -2e-10 * max(1.0, float(np.abs(W).max())) if np.all(np.isfinite(W)) else np.nan
-        if not (np.allclose(W, W.T) and np.linalg.eigvalsh(W + W.T).min() >= tol):
-            raise ValueError("cost_weight must be a finite, symmetric positive semi-definite matrix (a weight on "
-                             "squared distances); this one is not")
 
         self.goal_spec = GoalEnvSpec(
             state_names=state_names, angle_names=tuple(angles),
@@ -299,11 +290,20 @@ class GymGoalAdapter(gym.Env):
 
     # ----------------------------------------------------------------- reading the env
     def _state(self, obs: Observation) -> np.ndarray:
-        x = np.asarray(self._state_fn(self.env.unwrapped, obs), dtype=np.float64).reshape(-1)
-        return x
+        return np.asarray(self._state_fn(self.env.unwrapped, obs), dtype=np.float64).reshape(-1)
 
     def _target(self, obs: Observation) -> np.ndarray:
         return np.asarray(self._target_fn(self.env.unwrapped, obs), dtype=np.float64).reshape(-1)
+
+    def _resets(self, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """The states `(n, D)` and targets `(n, T)` the wrapped env starts from at ``n`` resets seeded ``seed``,
+        ``seed + 1``, ..."""
+        states, targets = [], []
+        for k in range(n):  # read at once: an env may reuse its observation's arrays
+            obs, _ = self.env.reset(seed=seed + k)
+            states.append(self._state(obs))
+            targets.append(self._target(obs))
+        return np.array(states), np.array(targets)
 
     @property
     def spec(self):
@@ -372,8 +372,4 @@ class GymGoalAdapter(gym.Env):
     def draw_targets(self, n: int, seed: int) -> np.ndarray:
         """`(n, T)` the targets the env draws itself, at ``n`` resets seeded ``seed``, ``seed + 1``, ...
         (the goal-conditioned protocol tests on these, where an env offers them)."""
-        out = []
-        for k in range(int(n)):
-            obs, _ = self.env.reset(seed=int(seed) + k)
-            out.append(self._target(obs))
-        return np.array(out).reshape(int(n), self.goal_spec.target_dim)
+        return self._resets(int(n), int(seed))[1].reshape(int(n), self.goal_spec.target_dim)
