@@ -228,7 +228,8 @@ def evaluate(run_dir: Path, rollouts: int | None = None, seed: int = EVAL_SEED, 
     preset = read_preset(run_dir)
     protocol = protocol_for(preset["env_id"])
     own = dict(preset.get("evaluation") or {})  # the experiment's defaults; given options win
-    rollouts = own.pop("rollouts", None) if rollouts is None else rollouts
+    own_rollouts = own.pop("rollouts", None)
+    rollouts = own_rollouts if rollouts is None else rollouts
     options = {**own, **{k: v for k, v in options.items() if v is not None}}
     protocol.check_options("evaluate", options)
     env = make_env(preset["env_id"], **(preset.get("env_kwargs") or {}))

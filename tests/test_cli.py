@@ -191,3 +191,14 @@ def test_a_run_dir_that_is_a_file_is_one_line_with_status_2(tmp_path, capsys):
         assert main(["train", "--preset", "cartpole-tiny", "--run-dir", str(run), "--no-progress"]) == 2
         err = capsys.readouterr().err
         assert err == f"spmt-rl train: error: the run directory {run} cannot be made: {tmp_path / 'taken'} is a file\n"
+
+
+def test_a_presets_evaluation_defaults_yield_to_the_callers(tmp_path, monkeypatch):
+    """A preset's own ``rollouts`` is the default of ``evaluate``; a given ``rollouts`` replaces it (it is not
+    passed on to the protocol as an option it does not take)."""
+    own = replace(presets.PRESETS["cartpole-tiny"], evaluation={"rollouts": 3})
+    monkeypatch.setitem(presets.PRESETS, "tiny-own-rollouts", own)
+    run = tmp_path / "run"
+    runs.train("tiny-own-rollouts", run, trials=2, progress=False)
+    assert runs.evaluate(run)["rollouts_per_target"] == 3
+    assert runs.evaluate(run, rollouts=2)["rollouts_per_target"] == 2
