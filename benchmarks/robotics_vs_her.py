@@ -1,29 +1,32 @@
 """Success rate against environment steps: SPMT-PILCO beside Stable-Baselines3's SAC (+ HER), same env, same goals.
 
-For a community task run through the adapter (``fetch-reach``: ``FetchReach-v4``), on the same machine in
-one run:
+For a community task run through the adapter (``fetch-reach``: ``FetchReach-v4``; ``reacher``:
+``Reacher-v5``), on the same machine in one run:
 
 * **SPMT-PILCO**: the preset, trained seed by seed in ``runs/<preset>-seed<S>`` (resumed where it
   exists, as ``spmt-rl train`` does), its policy tested after every trial;
-* **SAC + HER**: ``stable_baselines3.SAC`` with ``HerReplayBuffer`` (``future`` goals, 4 per transition)
-  and ``MultiInputPolicy``, every other setting SB3's default, on the raw env (its own observation and
-  its 4-D action), tested at a list of step budgets.
+* **SAC**: ``stable_baselines3.SAC`` on the raw env (its own observation, action, reward and control rate),
+  every setting SB3's default; on a GoalEnv (FetchReach) with ``HerReplayBuffer`` (``future`` goals, 4 per
+  transition) and ``MultiInputPolicy``, on a flat env (Reacher) with ``MlpPolicy``; tested at a list of step
+  budgets.
 
 Both are tested on the same held-out goals: the ``--test-goals`` goals the env draws at resets seeded
 ``--test-seed``, ``--test-seed + 1``, ... (by default those of the goal-conditioned protocol's
-evaluation, which no choice of the preset's settings saw), one episode each, success being the env's own
-``is_success`` after the last step. It writes ``results.json`` (every curve, the steps each method first
-reached ``--level`` success at, their ratio, SB3's version and settings, wall times) and a figure of
-success against steps (log scale) to ``--out``, and prints the table.
+evaluation, which no choice of the preset's settings saw), one episode each. An episode succeeds where its
+last step ends within the task's distance of the goal (:data:`TASKS`: FetchReach's own ``is_success``, 5 cm;
+Reacher's fingertip touching the target, 2 cm). Steps are the env's own (an adapter step of
+``action_repeat`` env steps counts as that many). It writes ``results.json`` (every curve with each goal's
+final distance, the steps each method first reached ``--level`` success at, their ratio, SB3's version and
+settings, wall times) and a figure of success against steps (log scale) to ``--out``, and prints the table.
 
 Usage::
 
-    python benchmarks/robotics_vs_her.py [--seeds 1 2 3 4 5] [--her-seeds 1 2 3] [--her-budgets 500 1000 ...]
-                                         [--out runs/robotics/fetch-reach-vs-her]
+    python benchmarks/robotics_vs_her.py [--preset fetch-reach] [--seeds 1 2 3 4 5] [--her-seeds 1 2 3]
+                                         [--her-budgets 500 1000 ...] [--out DIR]
 
 Every curve is kept in ``--out/curves/`` as it is finished, and a run started again skips the curves it
 finds there, so an interrupted benchmark loses at most the curve it was on, and curves can be run in
-parallel processes (``--seeds`` with no seeds runs only SAC + HER) and then pooled by a last run that finds
+parallel processes (``--seeds`` with no seeds runs only SAC) and then pooled by a last run that finds
 them all. It needs the ``robotics`` and ``baselines`` extras (``pip install '.[robotics,baselines]'``).
 """
 
@@ -48,7 +51,12 @@ TEST_SEED = 12346
 #: the test rollouts' reset seeds are drawn from this one (as the protocol does)
 ROLLOUT_SEED = 12347
 BUDGETS = (250, 500, 1000, 2000, 3000, 5000, 7500, 10000, 15000, 20000)
-RAW_ENV = {"fetch-reach": "FetchReach-v4"}
+#: preset -> the raw env SB3 learns on, whether it is a GoalEnv (SAC + HER) or a flat one (SAC), and the
+#: distance (m) within which an episode's last step is a success: FetchReach's own ``is_success``
+#: (``distance_threshold``, 5 cm); for Reacher, the fingertip touching the target (their spheres' radii,
+#: 1 cm and 0.9 cm, rounded up)
+TASKS = {"fetch-reach": ("FetchReach-v4", True, 0.05), "reacher": ("Reacher-v5", False, 0.02)}
+RAW_ENV = {k: v[0] for k, v in TASKS.items()}
 
 
 def pilco_curve(preset: str, seed: int, goals: np.ndarray, runs: Path) -> dict:
@@ -57,10 +65,10 @@ def pilco_curve(preset: str, seed: int, goals: np.ndarray, runs: Path) -> dict:
     from spmt_rl.experiments.presets import PRESETS, make_env
     from spmt_rl.experiments.runs import train
 
-    p = PRESETS[preset]
+    p, within = PRESETS[preset], TASKS[preset][2]
     env = make_env(p.env_id, **p.env_kwargs)
     run_dir = runs / f"{preset}-seed{seed}"
-    steps, success, distance, wall = [], [], [], []
+    steps, success, distance, per_goal, wall = [], [], [], [], []
     start = time.perf_counter()
     for k in range(1, p.trials + 1):
         agent = train(preset, run_dir, trials=k, seed=seed, progress=False)
@@ -69,40 +77,51 @@ def pilco_curve(preset: str, seed: int, goals: np.ndarray, runs: Path) -> dict:
                              "a new run directory")
         wall.append(time.perf_counter() - start)
         res = evaluate_targets(agent, env, goals, rollouts=1, seed=ROLLOUT_SEED)
-        steps.append(int(sum(len(r["costs"]) for r in agent.rollouts)))
-        success.append(float(np.mean([r["success_rate"] for r in res])))
-        distance.append(float(np.mean([r["final_distance"] for r in res])))
+        d = np.array([r["final_distance"] for r in res])
+        steps.append(int(sum(len(r["costs"]) for r in agent.rollouts) * env.unwrapped.action_repeat))
+        success.append(float(np.mean(d < within)))
+        distance.append(float(d.mean()))
+        per_goal.append(d.round(6).tolist())
         log.info("PILCO seed %d, trial %d (%d steps): success %.0f %%, final distance %.4f m", seed, k, steps[-1],
                  100 * success[-1], distance[-1])
         start = time.perf_counter() - wall[-1]  # evaluation time is not training time
     return {"seed": seed, "run_dir": str(run_dir), "steps": steps, "success": success,
-            "final_distance": distance, "train_wall_s": wall}
+            "final_distance": distance, "final_distances": per_goal, "train_wall_s": wall}
 
 
-def her_curve(env_id: str, seed: int, goals: np.ndarray, budgets, test_seed: int) -> dict:
-    """SAC + HER (SB3 defaults) on the raw env; its success on the same goals at each budget."""
+def sb3_curve(preset: str, seed: int, goals: np.ndarray, budgets, test_seed: int) -> dict:
+    """SAC (SB3 defaults; with HER on a GoalEnv) on the raw env; its success on the same goals at each budget."""
     import gymnasium as gym
-    import gymnasium_robotics
     from stable_baselines3 import SAC, HerReplayBuffer
     from stable_baselines3.common.callbacks import BaseCallback
 
-    gym.register_envs(gymnasium_robotics)
+    env_id, goal_env, within = TASKS[preset]
+    if goal_env:
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
     env, test_env = gym.make(env_id), gym.make(env_id)
 
-    def success_rate(model) -> tuple[float, float]:
-        wins, dist = [], []
+    def goal_and_distance(obs) -> tuple[np.ndarray, float]:
+        if goal_env:
+            return obs["desired_goal"], float(np.linalg.norm(obs["achieved_goal"] - obs["desired_goal"]))
+        u = test_env.unwrapped  # Reacher: the target body's and the fingertip's positions
+        target = u.get_body_com("target")[:2]
+        return target, float(np.linalg.norm(u.get_body_com("fingertip")[:2] - target))
+
+    def success_rate(model) -> tuple[float, float, list[float]]:
+        dist = []
         for k, goal in enumerate(goals):
             obs, _ = test_env.reset(seed=test_seed + k)
-            assert np.allclose(obs["desired_goal"], goal), "the raw env drew another goal than the adapter's"
-            info = {}
+            assert np.allclose(goal_and_distance(obs)[0], goal), "the raw env drew another goal than the adapter's"
             for _ in range(test_env.spec.max_episode_steps):
                 action, _ = model.predict(obs, deterministic=True)
-                obs, _, terminated, truncated, info = test_env.step(action)
+                obs, _, terminated, truncated, _ = test_env.step(action)
                 if terminated or truncated:
                     break
-            wins.append(bool(info["is_success"]))
-            dist.append(float(np.linalg.norm(obs["achieved_goal"] - obs["desired_goal"])))
-        return float(np.mean(wins)), float(np.mean(dist))
+            dist.append(goal_and_distance(obs)[1])
+        d = np.array(dist)
+        return float(np.mean(d < within)), float(d.mean()), d.round(6).tolist()
 
     class AtBudgets(BaseCallback):
         def __init__(self):
@@ -112,19 +131,23 @@ def her_curve(env_id: str, seed: int, goals: np.ndarray, budgets, test_seed: int
         def _on_step(self) -> bool:
             if self.num_timesteps in budgets:
                 self.train_s += time.perf_counter() - self._t
-                s, d = success_rate(self.model)
-                self.rows.append((self.num_timesteps, s, d, self.train_s))
-                log.info("SAC+HER seed %d, %d steps: success %.0f %%, final distance %.4f m (%.0f s)", seed,
+                s, d, per_goal = success_rate(self.model)
+                self.rows.append((self.num_timesteps, s, d, per_goal, self.train_s))
+                log.info("SAC seed %d, %d steps: success %.0f %%, final distance %.4f m (%.0f s)", seed,
                          self.num_timesteps, 100 * s, d, self.train_s)
                 self._t = time.perf_counter()
             return True
 
-    model = SAC("MultiInputPolicy", env, replay_buffer_class=HerReplayBuffer,
-                replay_buffer_kwargs=dict(n_sampled_goal=4, goal_selection_strategy="future"), seed=seed, device="cpu")
+    if goal_env:
+        model = SAC("MultiInputPolicy", env, replay_buffer_class=HerReplayBuffer, seed=seed, device="cpu",
+                    replay_buffer_kwargs=dict(n_sampled_goal=4, goal_selection_strategy="future"))
+    else:
+        model = SAC("MlpPolicy", env, seed=seed, device="cpu")
     cb = AtBudgets()
     model.learn(total_timesteps=max(budgets), callback=cb)
-    steps, success, distance, wall = map(list, zip(*cb.rows, strict=True))
-    return {"seed": seed, "steps": steps, "success": success, "final_distance": distance, "train_wall_s": wall}
+    steps, success, distance, per_goal, wall = map(list, zip(*cb.rows, strict=True))
+    return {"seed": seed, "steps": steps, "success": success, "final_distance": distance,
+            "final_distances": per_goal, "train_wall_s": wall}
 
 
 def first_reaching(curve: dict, level: float) -> int | None:
@@ -137,7 +160,8 @@ def figure(results: dict, path: Path) -> None:
 
     fig = Figure(figsize=(6.5, 4), tight_layout=True)
     ax = fig.add_subplot()
-    methods = (("pilco", "SPMT-PILCO (feedback policy)", "C0"), ("her", "SAC + HER (SB3 defaults)", "C3"))
+    methods = (("pilco", f"SPMT-PILCO ({results['pilco_policy']} policy)", "C0"),
+               ("her", f"{results['sb3']['label']} (SB3 defaults)", "C3"))
     for key, label, colour in methods:
         for i, c in enumerate(results[key]):
             ax.plot(c["steps"], np.array(c["success"]) * 100, "o-", color=colour, alpha=0.6, ms=3,
@@ -157,15 +181,20 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default="fetch-reach", choices=sorted(RAW_ENV))
     ap.add_argument("--seeds", type=int, nargs="*", default=[1, 2, 3, 4, 5], help="SPMT-PILCO training seeds")
-    ap.add_argument("--her-seeds", type=int, nargs="*", default=[1, 2, 3], help="SAC + HER seeds (none: skip)")
+    ap.add_argument("--her-seeds", type=int, nargs="*", default=[1, 2, 3], help="SAC (+ HER) seeds (none: skip)")
     ap.add_argument("--her-budgets", type=int, nargs="+", default=list(BUDGETS))
     ap.add_argument("--test-goals", type=int, default=100)
     ap.add_argument("--test-seed", type=int, default=TEST_SEED)
     ap.add_argument("--level", type=float, default=0.9, help="the success rate whose steps are compared")
     ap.add_argument("--runs", type=Path, default=Path("runs"), help="where the SPMT-PILCO runs live")
-    ap.add_argument("--out", type=Path, default=Path("runs/robotics/fetch-reach-vs-her"))
+    ap.add_argument("--out", type=Path, default=None,
+                    help="default: runs/robotics/fetch-reach-vs-her, runs/robotics/reacher-vs-sac")
     ap.add_argument("--figure", type=Path, default=None, help="also save the figure here (e.g. under docs/figures/)")
     args = ap.parse_args(argv)
+    goal_env = TASKS[args.preset][1]
+    label = "SAC + HER" if goal_env else "SAC"
+    if args.out is None:
+        args.out = Path("runs/robotics") / f"{args.preset}-vs-{'her' if goal_env else 'sac'}"
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
     torch.set_num_threads(1)
 
@@ -184,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
         return curve
 
     pilco = [cached(f"pilco-seed{s}", lambda s=s: pilco_curve(args.preset, s, goals, args.runs)) for s in args.seeds]
-    her = [cached(f"her-seed{s}", lambda s=s: her_curve(RAW_ENV[args.preset], s, goals, set(args.her_budgets),
+    her = [cached(f"her-seed{s}", lambda s=s: sb3_curve(args.preset, s, goals, set(args.her_budgets),
                                                         args.test_seed)) for s in args.her_seeds]
     if not pilco or not her:
         log.info("curves kept in %s; run again with every seed to pool them", args.out / "curves")
@@ -205,8 +234,11 @@ def main(argv: list[str] | None = None) -> int:
         "level": args.level, "pilco": pilco, "her": her,
         "pilco_steps_to_level": reached_p, "her_steps_to_level": reached_h,
         "median_ratio_her_over_pilco": (med(reached_h) / med(reached_p)) if med(reached_h) and med(reached_p) else None,
-        "sb3": {"version": stable_baselines3.__version__, "algorithm": "SAC", "policy": "MultiInputPolicy",
-                "replay_buffer": "HerReplayBuffer(n_sampled_goal=4, goal_selection_strategy='future')",
+        "success_within_m": TASKS[args.preset][2], "pilco_policy": p.agent.policy,
+        "sb3": {"version": stable_baselines3.__version__, "algorithm": "SAC", "label": label,
+                "policy": "MultiInputPolicy" if goal_env else "MlpPolicy",
+                "replay_buffer": ("HerReplayBuffer(n_sampled_goal=4, goal_selection_strategy='future')" if goal_env
+                                  else "SB3's default ReplayBuffer"),
                 "other_settings": "SB3 defaults", "device": "cpu", "torch_threads": 1},
         "commit": commit, "machine": f"{platform.machine()}, one torch thread, {platform.platform()}",
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
@@ -217,11 +249,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.figure is not None:
         figure(results, args.figure)
     lines = [f"{'method':<12} {'seed':>4}  steps to {100 * args.level:.0f} %   success at each measured budget"]
-    for name, curves, reached in (("SPMT-PILCO", pilco, reached_p), ("SAC+HER", her, reached_h)):
+    for name, curves, reached in (("SPMT-PILCO", pilco, reached_p), (label, her, reached_h)):
         for c, r in zip(curves, reached, strict=True):
             pts = ", ".join(f"{s}: {100 * v:.0f}" for s, v in zip(c["steps"], c["success"], strict=True))
             lines.append(f"{name:<12} {c['seed']:>4}  {str(r):>14}   {pts}")
-    lines.append(f"median steps to {100 * args.level:.0f} %: SPMT-PILCO {med(reached_p)}, SAC+HER {med(reached_h)}; "
+    lines.append(f"median steps to {100 * args.level:.0f} %: SPMT-PILCO {med(reached_p)}, {label} {med(reached_h)}; "
                  f"ratio {results['median_ratio_her_over_pilco']}")
     sys.stdout.write("\n".join(lines) + "\n")
     return 0
