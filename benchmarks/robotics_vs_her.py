@@ -1,7 +1,7 @@
 """Success rate against environment steps: SPMT-PILCO beside Stable-Baselines3's SAC (+ HER), same env, same goals.
 
-For a community task run through the adapter (``fetch-reach``: ``FetchReach-v4``; ``reacher``:
-``Reacher-v5``), on the same machine in one run:
+For a community task run through the adapter (``fetch-reach``: ``FetchReach-v4``; ``reacher`` and
+``reacher-joint``: ``Reacher-v5``), on the same machine in one run:
 
 * **SPMT-PILCO**: the preset, trained seed by seed in ``runs/<preset>-seed<S>`` (resumed where it
   exists, as ``spmt-rl train`` does), its policy tested after every trial;
@@ -55,13 +55,17 @@ BUDGETS = (250, 500, 1000, 2000, 3000, 5000, 7500, 10000, 15000, 20000)
 #: distance (m) within which an episode's last step is a success: FetchReach's own ``is_success``
 #: (``distance_threshold``, 5 cm); for Reacher, the fingertip touching the target (their spheres' radii,
 #: 1 cm and 0.9 cm, rounded up)
-TASKS = {"fetch-reach": ("FetchReach-v4", True, 0.05), "reacher": ("Reacher-v5", False, 0.02)}
+#: ``reacher-joint`` states the same goals in joint angles: its baseline is Reacher's (one SAC run serves both),
+#: on the goals in metres (:func:`~spmt_rl.envs.robotics.reacher_fk` of its own)
+TASKS = {"fetch-reach": ("FetchReach-v4", True, 0.05), "reacher": ("Reacher-v5", False, 0.02),
+         "reacher-joint": ("Reacher-v5", False, 0.02)}
 RAW_ENV = {k: v[0] for k, v in TASKS.items()}
 
 
 def pilco_curve(preset: str, seed: int, goals: np.ndarray, runs: Path) -> dict:
     """Train the preset's run of ``seed`` trial by trial; its success on ``goals`` after each trial."""
     from spmt_rl.experiments.generic import evaluate_targets
+    from spmt_rl.envs.robotics import reacher_fk
     from spmt_rl.experiments.presets import PRESETS, make_env
     from spmt_rl.experiments.runs import train
 
@@ -179,7 +183,7 @@ def figure(results: dict, path: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--preset", default="fetch-reach", choices=sorted(RAW_ENV))
+    ap.add_argument("--preset", default="fetch-reach", choices=sorted(TASKS))
     ap.add_argument("--seeds", type=int, nargs="*", default=[1, 2, 3, 4, 5], help="SPMT-PILCO training seeds")
     ap.add_argument("--her-seeds", type=int, nargs="*", default=[1, 2, 3], help="SAC (+ HER) seeds (none: skip)")
     ap.add_argument("--her-budgets", type=int, nargs="+", default=list(BUDGETS))
@@ -188,16 +192,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--level", type=float, default=0.9, help="the success rate whose steps are compared")
     ap.add_argument("--runs", type=Path, default=Path("runs"), help="where the SPMT-PILCO runs live")
     ap.add_argument("--out", type=Path, default=None,
-                    help="default: runs/robotics/fetch-reach-vs-her, runs/robotics/reacher-vs-sac")
+                    help="default: runs/robotics/fetch-reach-vs-her; runs/robotics/reacher-vs-sac for both Reachers")
     ap.add_argument("--figure", type=Path, default=None, help="also save the figure here (e.g. under docs/figures/)")
     args = ap.parse_args(argv)
     goal_env = TASKS[args.preset][1]
     label = "SAC + HER" if goal_env else "SAC"
     if args.out is None:
-        args.out = Path("runs/robotics") / f"{args.preset}-vs-{'her' if goal_env else 'sac'}"
+        args.out = Path("runs/robotics") / ("fetch-reach-vs-her" if goal_env else "reacher-vs-sac")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
     torch.set_num_threads(1)
 
+    from spmt_rl.envs.robotics import reacher_fk
     from spmt_rl.experiments.presets import PRESETS, make_env
 
     p = PRESETS[args.preset]
@@ -212,9 +217,12 @@ def main(argv: list[str] | None = None) -> int:
         path.write_text(json.dumps(curve, indent=1))
         return curve
 
-    pilco = [cached(f"pilco-seed{s}", lambda s=s: pilco_curve(args.preset, s, goals, args.runs)) for s in args.seeds]
-    her = [cached(f"her-seed{s}", lambda s=s: sb3_curve(args.preset, s, goals, set(args.her_budgets),
-                                                        args.test_seed)) for s in args.her_seeds]
+    raw_goals = reacher_fk(goals) if args.preset == "reacher-joint" else goals
+    pilco = [cached(f"{args.preset}-seed{s}", lambda s=s: pilco_curve(args.preset, s, goals, args.runs))
+             for s in args.seeds]
+    her = [cached(f"{'her' if goal_env else 'sac'}-seed{s}", lambda s=s: sb3_curve(args.preset, s, raw_goals,
+                                                                               set(args.her_budgets), args.test_seed))
+           for s in args.her_seeds]
     if not pilco or not her:
         log.info("curves kept in %s; run again with every seed to pool them", args.out / "curves")
         return 0

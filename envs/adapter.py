@@ -19,6 +19,9 @@ What it cannot state is estimated from the env itself, where not given: the star
 and the target range from ``probe_resets`` resets of the env (with seeds of their own), and the control
 period from the env's ``dt``. The env's own reward (for a ``GoalEnv``, its ``compute_reward``) is kept
 as ``info["env_reward"]``, and its ``info["is_success"]`` passes through; the evaluation counts it.
+``info["distance"]`` is the cost's distance, or the task's own measure where one is given (``distance``:
+say, the fingertip's distance from its goal in metres, for a target stated in joint angles); the
+evaluation reports it after the last step.
 
 Every mistake in these statements is a ``ValueError`` when the adapter is made, not a wrong answer later.
 """
@@ -110,6 +113,9 @@ class GymGoalAdapter(gym.Env):
             registration's time limit counts the adapter's steps.
         probe_resets: resets that estimate what is not given; seeded ``probe_seed``, ``probe_seed + 1``, ...
         probe_seed: see ``probe_resets``.
+        distance: ``distance(env, observation, target) -> float``, the distance ``info["distance"]`` reports
+            (the task's own measure, in its own units), with ``env`` the unwrapped env; default: the cost's,
+            :meth:`GoalEnvSpec.distance <spmt_rl.spec.GoalEnvSpec.distance>` of the state from the target.
 
     Raises:
         ValueError: a state index out of range, an angle that is not a state entry, a target embedding of the
@@ -145,6 +151,7 @@ class GymGoalAdapter(gym.Env):
         action_repeat: int = 1,
         probe_resets: int = PROBE_RESETS,
         probe_seed: int = 0,
+        distance: Callable[[gym.Env, Observation, np.ndarray], float] | None = None,
     ):
         if not isinstance(env, gym.Env):
             raise ValueError(f"env must be a gymnasium.Env, got {type(env).__name__}")
@@ -236,6 +243,10 @@ class GymGoalAdapter(gym.Env):
             raise ValueError(f"set_target must be a function, the name of a reset option, or None; "
                              f"got {set_target!r}")
         self._set_target = set_target
+        if distance is not None and not callable(distance):
+            raise ValueError(f"distance must be a function distance(env, observation, target) or None, got "
+                             f"{distance!r}")
+        self._distance_fn = distance
 
         # --- what the env itself tells: dt, start distribution, target range
         if dt is None:
@@ -364,8 +375,10 @@ class GymGoalAdapter(gym.Env):
 
     def _info(self, obs: Observation, info: dict) -> dict:
         x = self._state(obs)
+        d = (self.goal_spec.distance(x, self.target) if self._distance_fn is None
+             else self._distance_fn(self.env.unwrapped, obs, self.target.copy()))
         info.update(state=x, target=self.target.copy(), cost=float(self.goal_spec.cost(x, self.target)),
-                    distance=float(self.goal_spec.distance(x, self.target)))
+                    distance=float(d))
         return info
 
     # ----------------------------------------------------------------- the env's own goals

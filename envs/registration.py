@@ -40,7 +40,10 @@ ENVIRONMENTS: dict[str, dict] = {
         env_id: dict(entry_point=f"spmt_rl.envs.robotics:{factory}", max_episode_steps=MUJOCO_TASK_EPISODE_STEPS)
         for env_id, factory in (("SPMTFetchReach-v4", "fetch_reach"), ("SPMTFetchPush-v4", "fetch_push"))
     },
-    "SPMTReacher-v5": dict(entry_point="spmt_rl.envs.robotics:reacher", max_episode_steps=REACHER_EPISODE_STEPS),
+    **{
+        env_id: dict(entry_point=f"spmt_rl.envs.robotics:{factory}", max_episode_steps=REACHER_EPISODE_STEPS)
+        for env_id, factory in (("SPMTReacher-v5", "reacher"), ("SPMTReacherJoint-v5", "reacher_joint"))
+    },
 }
 
 

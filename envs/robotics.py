@@ -5,12 +5,18 @@
 * ``SPMTReacher-v5``: Gymnasium's ``Reacher-v5``, a torque-driven two-link arm. The state is the two joint
   angles, their velocities and the fingertip's position; the target is the fingertip's goal, set by
   moving the env's target body. The torques change at 25 Hz, every other step of the env.
+* ``SPMTReacherJoint-v5``: the same arm and goals, the target stated in joint angles instead: the
+  angles that put the fingertip on the goal (the arm's inverse kinematics, elbow bent one way), with the
+  state the joint angles and velocities. The cost is on the joint angles; ``info["distance"]`` is still
+  the fingertip's distance from the goal in metres. Given the kinematics, the learner is left only the
+  dynamics, which in joint space are nearly linear.
 * ``SPMTFetchPush-v4``: Gymnasium-Robotics' ``FetchPush-v4``. The state is the gripper's and the block's
   positions, the target the block's goal; the cost weighs the block's distance from its goal and,
   less, the gripper's distance from the block (the gripper has to reach the block before it can push).
 
 They need the optional extra: ``pip install 'spmt-rl[robotics]'`` (``gymnasium-robotics``, ``mujoco``).
-Each cost is the saturating cost of a distance in metres; ``distance`` in every step's ``info`` is it.
+Each cost but the joint-space Reacher's is the saturating cost of a distance in metres; ``distance`` in every
+step's ``info`` is that distance (for the joint-space Reacher, the fingertip's, in metres).
 """
 
 from __future__ import annotations
@@ -20,7 +26,8 @@ import numpy as np
 
 from .adapter import GymGoalAdapter
 
-__all__ = ["REACHER_RADIUS", "fetch_push", "fetch_reach", "reacher", "reacher_rule"]
+__all__ = ["REACHER_RADIUS", "fetch_push", "fetch_reach", "reacher", "reacher_fk", "reacher_ik", "reacher_joint",
+           "reacher_rule"]
 
 _EXTRA = "pip install 'spmt-rl[robotics]'"
 #: Reacher-v5 draws its goals uniformly in the disc of this radius (m) about the arm's base
@@ -102,6 +109,68 @@ def reacher(cost_width: float = 0.05, action_repeat: int = 2, **kwargs) -> GymGo
         cost_weight={"tip_x": 1.0, "tip_y": 1.0}, cost_width=cost_width, set_target=_reacher_goal,
         action_repeat=action_repeat,
         target_low=[-REACHER_RADIUS] * 2, target_high=[REACHER_RADIUS] * 2, target_rule=reacher_rule,
+    )  # fmt: skip
+
+
+#: Reacher-v5's upper arm and forearm (to the fingertip) and its elbow's range (m, m, rad), as its model states
+REACHER_LINKS = (0.1, 0.11, 3.0)
+
+
+def reacher_ik(goal, links=REACHER_LINKS) -> np.ndarray:
+    """The joint angles ``(q1, q2)`` `(..., 2)` that put Reacher's fingertip on ``goal`` `(..., 2)` (m), the elbow
+    bent positively (``0 <= q2 <= q2_max``); ``q1`` in ``(-pi, pi]``. A goal out of reach (nearer the base than
+    the folded arm, or beyond the stretched one) gets the angles of the nearest point in reach on its ray."""
+    l1, l2, q2_max = links
+    g = np.asarray(goal, dtype=np.float64)
+    c = np.clip((np.square(g).sum(-1) - l1**2 - l2**2) / (2 * l1 * l2), np.cos(q2_max), 1.0)
+    q2 = np.arccos(c)
+    q1 = np.arctan2(g[..., 1], g[..., 0]) - np.arctan2(l2 * np.sin(q2), l1 + l2 * np.cos(q2))
+    return np.stack([np.angle(np.exp(1j * q1)), q2], -1)
+
+
+def reacher_fk(q, links=REACHER_LINKS) -> np.ndarray:
+    """The fingertip's position `(..., 2)` (m) at joint angles ``q`` `(..., 2)`."""
+    l1, l2, _ = links
+    q = np.asarray(q, dtype=np.float64)
+    q1, q12 = q[..., 0], q[..., 0] + q[..., 1]
+    return np.stack([l1 * np.cos(q1) + l2 * np.cos(q12), l1 * np.sin(q1) + l2 * np.sin(q12)], -1)
+
+
+def _links(env) -> tuple[float, float, float]:
+    m = env.model
+    return float(m.body("body1").pos[0]), float(m.body("fingertip").pos[0]), float(m.joint("joint1").range[1])
+
+
+def _fingertip_distance(env, obs, target) -> float:
+    """The fingertip's distance from the target body (m), as Reacher-v5 measures it."""
+    return float(np.linalg.norm(env.get_body_com("fingertip")[:2] - env.get_body_com("target")[:2]))
+
+
+def reacher_joint(cost_width: float = 0.25, velocity_weight: float = 0.01, action_repeat: int = 2,
+                  **kwargs) -> GymGoalAdapter:
+    """``Reacher-v5`` with the target in joint angles (see the module docstring); ``kwargs`` go to ``gym.make``.
+
+    The target is :func:`reacher_ik` of the env's goal (the link lengths read from its model), and setting
+    one puts the goal at :func:`reacher_fk` of it. The cost weighs the joint angles' error (rad) and, by
+    ``velocity_weight``, the joint velocities (rad/s): the arm is to rest at the target. ``info["distance"]``
+    is the fingertip's distance from the goal in metres. ``action_repeat`` as in :func:`reacher`.
+    """
+    env = _make("Reacher-v5", **kwargs)
+    links = _links(env.unwrapped)
+    if not np.allclose(links, REACHER_LINKS):
+        raise ValueError(f"this Reacher's links {links} are not Reacher-v5's {REACHER_LINKS}")
+
+    def set_goal(env, target):
+        return _reacher_goal(env, reacher_fk(target, links))
+
+    names = ("q1", "q2", "q1_dot", "q2_dot")
+    return GymGoalAdapter(
+        env, state=lambda env, obs: np.concatenate([env.data.qpos[:2], env.data.qvel[:2]]), state_names=names,
+        target=lambda env, obs: reacher_ik(obs[4:6], links), target_names=("goal_q1", "goal_q2"),
+        target_embedding={"q1": "goal_q1", "q2": "goal_q2"},
+        cost_weight={"q1": 1.0, "q2": 1.0, "q1_dot": velocity_weight, "q2_dot": velocity_weight},
+        cost_width=cost_width, set_target=set_goal, action_repeat=action_repeat, distance=_fingertip_distance,
+        target_low=[-np.pi, 0.0], target_high=[np.pi, links[2]],
     )  # fmt: skip
 
 

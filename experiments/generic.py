@@ -12,8 +12,10 @@ reset option and ``info["cost"]``.
 * **Per target**: ``rollouts`` rollouts of the agent's horizon, each reset with its own seed drawn from
   the evaluation seed; the mean cost per step (``info["cost"]`` after each step) with its 95 %
   standard error, the mean over the last fifth of the steps, the success rate, and the final
-  distance (:meth:`~spmt_rl.spec.GoalEnvSpec.distance` of the last state, the env's ``info["state"]``
-  where it reports one: the distance the cost saturates, in its units).
+  distance: the env's ``info["distance"]`` after the last step where it reports one (the adapter does:
+  the task's own measure where it was given one), else :meth:`~spmt_rl.spec.GoalEnvSpec.distance` of
+  the last state (the env's ``info["state"]`` where it reports one): the distance the cost saturates,
+  in its units.
 * **Success** of a rollout: the env's ``info["is_success"]`` after the last step where it reports one
   (a Gymnasium-Robotics convention); else a cost of at most :data:`SUCCESS_COST` (for the saturating
   cost, within ``1.18`` cost widths of the target) at every step of the last fifth of the episode: the
@@ -92,8 +94,11 @@ def evaluate_targets(agent, env, targets, rollouts: int = 100, seed: int = 0,
             reported = ep.final_info.get("is_success")
             held = bool(np.all(c[H - last:] <= success_cost))
             success.append(bool(reported) if reported is not None else held)
-            last_state = np.asarray(ep.final_info.get("state", ep.next_states[0, -1]), dtype=np.float64)
-            final.append(float(spec.distance(last_state, tau)))
+            reported_distance = ep.final_info.get("distance")
+            if reported_distance is None:
+                last_state = np.asarray(ep.final_info.get("state", ep.next_states[0, -1]), dtype=np.float64)
+                reported_distance = spec.distance(last_state, tau)
+            final.append(float(reported_distance))
         costs = np.array(costs)  # (R, H)
         per_rollout = costs.mean(1)
         out.append({

@@ -14,6 +14,7 @@ import numpy as np
 
 from spmt_rl.agents import AgentConfig
 from spmt_rl.envs.lynx_kinematics import BLOCK_SIZE
+from spmt_rl.envs.robotics import reacher_ik
 
 __all__ = ["PRESETS", "TASK_SEARCH", "TEST_BLOCKS", "TOWER_XY", "TRAIN_BLOCKS", "Preset", "block_goal", "env_preset",
            "make_env"]
@@ -64,7 +65,8 @@ def _xi(*diag: float) -> list[list[float]]:
 
 
 _FIVE = [[-1.0], [-0.5], [0.0], [0.5], [1.0]]
-#: fingertip targets in Reacher-v5's disc of radius 0.2 m (m), spread over its four quadrants
+#: fingertip targets in Reacher-v5's disc of radius 0.2 m (m), spread over its four quadrants (for
+#: ``reacher-joint``, the joint angles that reach them, Xi = (0.2 rad)^2 I on them)
 _REACHER_TARGETS = [[0.1, 0.1], [-0.1, 0.1], [0.0, -0.15], [0.15, -0.05], [-0.12, -0.08]]
 #: FetchReach-v4's gripper start (m), the centre of the goals it draws (initial_gripper_xpos, rounded)
 FETCH_HOME = (1.3418, 0.7491, 0.5347)
@@ -207,11 +209,18 @@ PRESETS: dict[str, Preset] = {
         "SPMTFetchReach-v4", replace(_FETCH_REACH, policy="affine"), trials=10, evaluation=_DRAWN_GOALS,
         description="fetch-reach with the paper's affine policy instead, 10 episodes (the ablation)",
     ),
+    "reacher-joint": Preset(
+        "SPMTReacherJoint-v5",
+        AgentConfig(reacher_ik(_REACHER_TARGETS).round(6).tolist(), _xi(0.2**2, 0.2**2, 0, 0), policy="feedback",
+                    policy_iters=100, threads=1),
+        trials=3, evaluation=_DRAWN_GOALS,
+        description="Reacher-v5, the target in joint angles (inverse kinematics given): a PD controller, 3 episodes",
+    ),
     "reacher": Preset(
         "SPMTReacher-v5",
         AgentConfig(_REACHER_TARGETS, _xi(0, 0, 0, 0, 0.03**2, 0.03**2), num_basis=50, **TASK_SEARCH, threads=1),
-        trials=30, evaluation=_DRAWN_GOALS,
-        description="Reacher-v5: the fingertip to 5 targets in the disc, RBF policy on the joint angles and velocities",
+        trials=30, evaluation=_DRAWN_GOALS, env_kwargs={"action_repeat": 5, "max_episode_steps": 10},
+        description="Reacher-v5, the fingertip's goal in metres: RBF policy at 10 Hz, 30 episodes",
     ),
     "cartpole-tiny": Preset(
         "SPMTCartPole-v0",

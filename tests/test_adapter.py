@@ -171,6 +171,7 @@ def test_a_hook_that_does_not_set_the_target_is_caught():
     (dict(action_fill=float("nan")), "action_fill must be finite"),
     (dict(state_names=("x", "y")), "state_names names 2 entries, the state has 4"),
     (dict(target_names=("g",)), "target_names names 1 coordinates, the target has 2"),
+    (dict(distance=0.05), "distance must be a function"),
 ])  # fmt: skip
 def test_bad_statements_are_value_errors_when_the_adapter_is_made(change, match):
     with pytest.raises(ValueError, match=match):
@@ -274,6 +275,56 @@ def test_reacher_through_the_adapter_keeps_the_contract_with_its_tip_in_the_stat
     assert -info["reward_dist"] == pytest.approx(info["distance"], rel=1e-9)  # the env's own distance term
     with pytest.raises(ValueError, match="disc of radius 0.2"):
         env.reset(options={"target": [0.19, 0.19]})
+
+
+def test_a_task_distance_of_its_own_is_reported_and_the_evaluation_reads_it(tmp_path):
+    """``distance=`` replaces the cost's distance in ``info`` (the task's own measure), and the goal-conditioned
+    protocol's final distance is that one."""
+    from spmt_rl.experiments.generic import evaluate_targets
+
+    env = point_mass(distance=lambda env, obs, target: 100.0 * float(np.linalg.norm(env.s[:2] - target)))
+    obs, info = env.reset(seed=0, options={"target": [0.5, -0.5]})
+    assert info["distance"] == pytest.approx(100 * np.linalg.norm(obs["observation"][:2] - [0.5, -0.5]))
+    assert info["distance"] == pytest.approx(100 * env.goal_spec.distance(obs["observation"], [0.5, -0.5]))
+    agent = SPMTPILCO(gym.wrappers.TimeLimit(env, 5), [[0.5, -0.5]], policy="feedback", policy_iters=1,
+                      progress=False)
+    res = evaluate_targets(agent, gym.wrappers.TimeLimit(env, 5), [[0.5, -0.5]], rollouts=1, seed=0)
+    seed = int(np.random.default_rng(0).integers(2**31 - 1))  # the protocol's first rollout's
+    ep = rollout(env, agent_policy(agent), np.array([0.5, -0.5]), 5, seed=seed)
+    assert res[0]["final_distance"] == pytest.approx(ep.final_info["distance"])
+    last = ep.final_info["state"]
+    assert res[0]["final_distance"] == pytest.approx(100 * env.goal_spec.distance(last, [0.5, -0.5]))
+
+
+@pytest.mark.skipif(importlib.util.find_spec("mujoco") is None, reason="needs MuJoCo: pip install 'spmt-rl[robotics]'")
+def test_reacher_in_joint_angles_keeps_the_contract_and_reports_the_fingertips_distance():
+    from spmt_rl.envs.robotics import REACHER_LINKS, reacher_fk, reacher_ik
+
+    env = gym.make("SPMTReacherJoint-v5")
+    check_goal_env(env)
+    raw = env.unwrapped.env.unwrapped
+    goals = np.random.default_rng(0).uniform(-0.2, 0.2, (200, 2))
+    r = np.hypot(*goals.T)
+    reach = (r > 0.02) & (r < 0.2)
+    q = reacher_ik(goals)
+    np.testing.assert_allclose(reacher_fk(q)[reach], goals[reach], atol=1e-12)  # every goal in reach is reached
+    assert np.all((q[:, 1] >= 0) & (q[:, 1] <= REACHER_LINKS[2])) and np.all(np.abs(q[:, 0]) <= np.pi)
+    far = reacher_fk(reacher_ik([0.3, 0.0]))  # out of reach: the stretched arm on its ray
+    np.testing.assert_allclose(far, [0.21, 0.0], atol=1e-12)
+    tau = reacher_ik([0.1, -0.05])
+    obs, info = env.reset(seed=3, options={"target": tau})
+    np.testing.assert_allclose(raw.get_body_com("target")[:2], [0.1, -0.05], atol=1e-12)
+    np.testing.assert_allclose(obs["desired_goal"], tau, atol=1e-12)
+    for _ in range(5):
+        obs, _, _, _, info = env.step(np.array([0.5, -0.5], np.float32))
+    tip = raw.get_body_com("fingertip")[:2]
+    np.testing.assert_allclose(tip, reacher_fk(obs["observation"][:2]), atol=1e-5)  # MuJoCo's last kinematics
+    assert info["distance"] == pytest.approx(np.hypot(*(tip - [0.1, -0.05])), rel=1e-12)  # metres, not radians
+    assert -info["reward_dist"] == pytest.approx(info["distance"], rel=1e-9)
+    drawn = env.unwrapped.draw_targets(3, 7)  # the env's own goals, in joint angles
+    for k, t in enumerate(drawn):
+        raw_obs, _ = raw.reset(seed=7 + k)
+        np.testing.assert_allclose(reacher_fk(t), raw_obs[4:6], atol=1e-12)
 
 
 def test_a_missing_robotics_extra_is_one_line_naming_it(monkeypatch):

@@ -87,8 +87,13 @@ def test_every_preset_builds_a_valid_agent(name):
         assert agent.config.training_targets == [list(map(float, t)) for t in p.agent.training_targets]
         np.testing.assert_array_equal(agent.target_cov, p.agent.target_cov)
         for k, v in p.env_kwargs.items():  # the env took the setting, and the agent's spec shows it
+            if k == "max_episode_steps":  # gym.make's own
+                assert limit == v
+                continue
             assert getattr(env.unwrapped, k) == v
-            if k == "release_height":
+            if k == "action_repeat":  # the adapter's: its control period
+                assert agent.spec.dt == pytest.approx(env.unwrapped.env.unwrapped.dt * v)
+            elif k == "release_height":
                 np.testing.assert_array_equal(agent.spec.target_offset[:3], [0.0, 0.0, v])
             elif k == "observe_command":
                 assert len(agent.spec.command_names) == (4 if v else 0)
