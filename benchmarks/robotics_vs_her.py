@@ -65,7 +65,6 @@ RAW_ENV = {k: v[0] for k, v in TASKS.items()}
 def pilco_curve(preset: str, seed: int, goals: np.ndarray, runs: Path) -> dict:
     """Train the preset's run of ``seed`` trial by trial; its success on ``goals`` after each trial."""
     from spmt_rl.experiments.generic import evaluate_targets
-    from spmt_rl.envs.robotics import reacher_fk
     from spmt_rl.experiments.presets import PRESETS, make_env
     from spmt_rl.experiments.runs import train
 
