@@ -25,7 +25,8 @@ Usage::
                                          [--her-budgets 500 1000 ...] [--out DIR]
 
 Every curve is kept in ``--out/curves/`` as it is finished, and a run started again skips the curves it
-finds there, so an interrupted benchmark loses at most the curve it was on, and curves can be run in
+finds there (an SPMT-PILCO curve is also kept after every trial, and carried on from), so an interrupted
+benchmark loses at most the SAC curve or the SPMT-PILCO trial it was on, and curves can be run in
 parallel processes (``--seeds`` with no seeds runs only SAC) and then pooled by a last run that finds
 them all. It needs the ``robotics`` and ``baselines`` extras (``pip install '.[robotics,baselines]'``).
 """
@@ -62,8 +63,12 @@ TASKS = {"fetch-reach": ("FetchReach-v4", True, 0.05), "reacher": ("Reacher-v5",
 RAW_ENV = {k: v[0] for k, v in TASKS.items()}
 
 
-def pilco_curve(preset: str, seed: int, goals: np.ndarray, runs: Path) -> dict:
-    """Train the preset's run of ``seed`` trial by trial; its success on ``goals`` after each trial."""
+def pilco_curve(preset: str, seed: int, goals: np.ndarray, runs: Path, partial: Path) -> dict:
+    """Train the preset's run of ``seed`` trial by trial; its success on ``goals`` after each trial.
+
+    The curve so far is written to ``partial`` after every trial, and a curve found there is carried on from
+    (its run directory then holds as many trials as it has points), so an interrupted curve loses at most
+    the trial it was on."""
     from spmt_rl.experiments.generic import evaluate_targets
     from spmt_rl.experiments.presets import PRESETS, make_env
     from spmt_rl.experiments.runs import train
@@ -71,25 +76,31 @@ def pilco_curve(preset: str, seed: int, goals: np.ndarray, runs: Path) -> dict:
     p, within = PRESETS[preset], TASKS[preset][2]
     env = make_env(p.env_id, **p.env_kwargs)
     run_dir = runs / f"{preset}-seed{seed}"
-    steps, success, distance, per_goal, wall = [], [], [], [], []
-    start = time.perf_counter()
-    for k in range(1, p.trials + 1):
+    curve = {"seed": seed, "run_dir": str(run_dir), "steps": [], "success": [], "final_distance": [],
+             "final_distances": [], "train_wall_s": []}
+    if partial.exists():
+        curve = json.loads(partial.read_text())
+        log.info("PILCO seed %d: carrying on from trial %d (%s)", seed, len(curve["steps"]), partial)
+    done = len(curve["steps"])
+    start = time.perf_counter() - (curve["train_wall_s"][-1] if done else 0.0)
+    for k in range(done + 1, p.trials + 1):
         agent = train(preset, run_dir, trials=k, seed=seed, progress=False)
         if len(agent.rollouts) != k:
-            raise SystemExit(f"{run_dir} holds a run of {len(agent.rollouts)} trials already; its curve needs "
-                             "a new run directory")
-        wall.append(time.perf_counter() - start)
+            raise SystemExit(f"{run_dir} holds a run of {len(agent.rollouts)} trials, its curve {k - 1}; the "
+                             "curve needs a new run directory")
+        curve["train_wall_s"].append(time.perf_counter() - start)
         res = evaluate_targets(agent, env, goals, rollouts=1, seed=ROLLOUT_SEED)
         d = np.array([r["final_distance"] for r in res])
-        steps.append(int(sum(len(r["costs"]) for r in agent.rollouts) * env.unwrapped.action_repeat))
-        success.append(float(np.mean(d < within)))
-        distance.append(float(d.mean()))
-        per_goal.append(d.round(6).tolist())
-        log.info("PILCO seed %d, trial %d (%d steps): success %.0f %%, final distance %.4f m", seed, k, steps[-1],
-                 100 * success[-1], distance[-1])
-        start = time.perf_counter() - wall[-1]  # evaluation time is not training time
-    return {"seed": seed, "run_dir": str(run_dir), "steps": steps, "success": success,
-            "final_distance": distance, "final_distances": per_goal, "train_wall_s": wall}
+        curve["steps"].append(int(sum(len(r["costs"]) for r in agent.rollouts) * env.unwrapped.action_repeat))
+        curve["success"].append(float(np.mean(d < within)))
+        curve["final_distance"].append(float(d.mean()))
+        curve["final_distances"].append(d.round(6).tolist())
+        partial.parent.mkdir(parents=True, exist_ok=True)
+        partial.write_text(json.dumps(curve, indent=1))
+        log.info("PILCO seed %d, trial %d (%d steps): success %.0f %%, final distance %.4f m", seed, k,
+                 curve["steps"][-1], 100 * curve["success"][-1], curve["final_distance"][-1])
+        start = time.perf_counter() - curve["train_wall_s"][-1]  # evaluation time is not training time
+    return curve
 
 
 def sb3_curve(preset: str, seed: int, goals: np.ndarray, budgets, test_seed: int) -> dict:
@@ -214,10 +225,13 @@ def main(argv: list[str] | None = None) -> int:
         curve = make()
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(curve, indent=1))
+        (path.parent / "partial" / path.name).unlink(missing_ok=True)
         return curve
 
     raw_goals = reacher_fk(goals) if args.preset == "reacher-joint" else goals
-    pilco = [cached(f"{args.preset}-seed{s}", lambda s=s: pilco_curve(args.preset, s, goals, args.runs))
+    partial = args.out / "curves" / "partial"
+    pilco = [cached(f"{args.preset}-seed{s}", lambda s=s: pilco_curve(args.preset, s, goals, args.runs,
+                                                                      partial / f"{args.preset}-seed{s}.json"))
              for s in args.seeds]
     her = [cached(f"{'her' if goal_env else 'sac'}-seed{s}", lambda s=s: sb3_curve(args.preset, s, raw_goals,
                                                                                set(args.her_budgets), args.test_seed))
