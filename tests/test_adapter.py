@@ -389,3 +389,18 @@ def test_the_fetch_reach_preset_trains_and_is_tested_on_the_goals_the_env_draws(
     for r in res["test_targets"]:
         assert 0 <= r["final_distance"] < 0.5 and r["success_rate"] in (0.0, 1.0)
     assert res["final_distance_test"] == pytest.approx(np.mean([r["final_distance"] for r in res["test_targets"]]))
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(importlib.util.find_spec("mujoco") is None, reason="needs MuJoCo: pip install 'spmt-rl[robotics]'")
+def test_the_joint_space_reacher_preset_reaches_drawn_goals_after_one_policy_episode(tmp_path):
+    """The ``reacher-joint`` preset, one random and one policy episode, on a development seed: every one of a
+    few goals the env draws is reached within 2 cm (the fingertip's distance, in metres)."""
+    from spmt_rl.experiments.generic import evaluate_targets
+    from spmt_rl.experiments.presets import PRESETS, make_env
+    from spmt_rl.experiments.runs import train
+
+    agent = train("reacher-joint", tmp_path / "run", trials=2, seed=0, progress=False)
+    env = make_env(PRESETS["reacher-joint"].env_id)
+    res = evaluate_targets(agent, env, env.unwrapped.draw_targets(5, 2024), rollouts=1, seed=0)
+    assert max(r["final_distance"] for r in res) < 0.02
