@@ -56,8 +56,8 @@ BUDGETS = (250, 500, 1000, 2000, 3000, 5000, 7500, 10000, 15000, 20000)
 #: distance (m) within which an episode's last step is a success: FetchReach's own ``is_success``
 #: (``distance_threshold``, 5 cm); for Reacher, the fingertip touching the target (their spheres' radii,
 #: 1 cm and 0.9 cm, rounded up)
-#: ``reacher-joint`` states the same goals in joint angles: its baseline is Reacher's (one SAC run serves both),
-#: on the goals in metres (:func:`~spmt_rl.envs.robotics.reacher_fk` of its own)
+#: ``reacher-joint`` states the same goals in joint angles: its baseline is Reacher's, on the goals in metres
+#: (:func:`~spmt_rl.envs.robotics.reacher_fk` of its own), so one SAC run serves both (copy its curves)
 TASKS = {"fetch-reach": ("FetchReach-v4", True, 0.05), "reacher": ("Reacher-v5", False, 0.02),
          "reacher-joint": ("Reacher-v5", False, 0.02)}
 RAW_ENV = {k: v[0] for k, v in TASKS.items()}
@@ -202,13 +202,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--level", type=float, default=0.9, help="the success rate whose steps are compared")
     ap.add_argument("--runs", type=Path, default=Path("runs"), help="where the SPMT-PILCO runs live")
     ap.add_argument("--out", type=Path, default=None,
-                    help="default: runs/robotics/fetch-reach-vs-her; runs/robotics/reacher-vs-sac for both Reachers")
+                    help="default: runs/robotics/<preset>-vs-her (a GoalEnv), runs/robotics/<preset>-vs-sac")
     ap.add_argument("--figure", type=Path, default=None, help="also save the figure here (e.g. under docs/figures/)")
     args = ap.parse_args(argv)
     goal_env = TASKS[args.preset][1]
     label = "SAC + HER" if goal_env else "SAC"
     if args.out is None:
-        args.out = Path("runs/robotics") / ("fetch-reach-vs-her" if goal_env else "reacher-vs-sac")
+        args.out = Path("runs/robotics") / f"{args.preset}-vs-{'her' if goal_env else 'sac'}"
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
     torch.set_num_threads(1)
 
