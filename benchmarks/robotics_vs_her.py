@@ -183,9 +183,12 @@ def figure(results: dict, path: Path) -> None:
     ax.axhline(100 * results["level"], color="0.5", ls=":", lw=1)
     ax.set_xscale("log")
     ax.set_xlabel("environment steps (log scale)")
-    ax.set_ylabel(f"success on {results['test_goals']} held-out goals (%)")
+    within = results.get("success_within_m")
+    ax.set_ylabel(f"success{'' if within is None else f' (within {100 * within:.0f} cm)'} on "
+                  f"{results['test_goals']} held-out goals (%)", fontsize=9)
     ax.set_ylim(-3, 103)
-    ax.set_title(f"{results['env']}: success against experience, one line per seed")
+    ax.set_title(f"{results['env']} ({results['preset']}): success against experience, one line per seed",
+                 fontsize=10)
     ax.legend(loc="center right")
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
