@@ -170,28 +170,32 @@ def first_reaching(curve: dict, level: float) -> int | None:
 
 
 def figure(results: dict, path: Path) -> None:
+    """Success (left) and mean final distance (right, log scale) against environment steps, a line per seed."""
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(6.5, 4), tight_layout=True)
-    ax = fig.add_subplot()
+    fig = Figure(figsize=(11, 4), tight_layout=True)
+    ax, ad = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
     methods = (("pilco", f"SPMT-PILCO ({results['pilco_policy']} policy)", "C0"),
                ("her", f"{results['sb3']['label']} (SB3 defaults)", "C3"))
     for key, label, colour in methods:
         for i, c in enumerate(results[key]):
-            ax.plot(c["steps"], np.array(c["success"]) * 100, "o-", color=colour, alpha=0.6, ms=3,
-                    label=label if i == 0 else None)
+            style = dict(color=colour, alpha=0.6, ms=3, label=label if i == 0 else None)
+            ax.plot(c["steps"], np.array(c["success"]) * 100, "o-", **style)
+            ad.plot(c["steps"], np.array(c["final_distance"]) * 100, "o-", **style)
     ax.axhline(100 * results["level"], color="0.5", ls=":", lw=1)
-    ax.set_xscale("log")
-    ax.set_xlabel("environment steps (log scale)")
     within = results.get("success_within_m")
     ax.set_ylabel(f"success{'' if within is None else f' (within {100 * within:.0f} cm)'} on "
                   f"{results['test_goals']} held-out goals (%)", fontsize=9)
     ax.set_ylim(-3, 103)
-    ax.set_title(f"{results['env']} ({results['preset']}): success against experience, one line per seed",
-                 fontsize=10)
-    ax.legend(loc="center right")
+    ad.set_yscale("log")
+    ad.set_ylabel("mean final distance from the goal (cm, log scale)", fontsize=9)
+    for a in (ax, ad):
+        a.set_xscale("log")
+        a.set_xlabel("environment steps (log scale)")
+        a.legend(loc="best", fontsize=8)
+    fig.suptitle(f"{results['env']} ({results['preset']}): against experience, one line per seed", fontsize=10)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=110)
 
 
 def main(argv: list[str] | None = None) -> int:
