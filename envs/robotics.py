@@ -152,10 +152,11 @@ def reacher_joint(cost_width: float = 1.0, velocity_weight: float = 0.01, action
 
     The target is :func:`reacher_ik` of the env's goal (the link lengths read from its model), and setting
     one puts the goal at :func:`reacher_fk` of it. The cost weighs the joint angles' error (rad) and, by
-    ``velocity_weight``, the joint velocities (rad/s): the arm is to rest at the target. The width is wide (1 rad)
-    because the goals lie up to pi rad from the start: a narrower cost is flat, with no gradient, at the arm's
-    start for most of them. ``info["distance"]``
-    is the fingertip's distance from the goal in metres. ``action_repeat`` as in :func:`reacher`.
+    ``velocity_weight``, the joint velocities (rad/s): the arm is to rest at the target. The width is wide
+    (1 rad) because the goals lie up to pi rad from the start: a narrower cost is flat, with no gradient, at
+    the arm's start for most of them. ``info["distance"]`` is the fingertip's distance from the goal in
+    metres. ``action_repeat`` as in :func:`reacher`. The arm's geometry is checked against
+    :data:`REACHER_LINKS` (a Reacher of other links needs its own kinematics).
     """
     env = _make("Reacher-v5", **kwargs)
     links = _links(env.unwrapped)
