@@ -40,7 +40,9 @@ import platform
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -52,15 +54,29 @@ TEST_SEED = 12346
 #: the test rollouts' reset seeds are drawn from this one (as the protocol does)
 ROLLOUT_SEED = 12347
 BUDGETS = (250, 500, 1000, 2000, 3000, 5000, 7500, 10000, 15000, 20000)
-#: preset -> the raw env SB3 learns on, whether it is a GoalEnv (SAC + HER) or a flat one (SAC), and the
-#: distance (m) within which an episode's last step is a success: FetchReach's own ``is_success``
-#: (``distance_threshold``, 5 cm); for Reacher, the fingertip touching the target (their spheres' radii,
-#: 1 cm and 0.9 cm, rounded up)
-#: ``reacher-joint`` states the same goals in joint angles: its baseline is Reacher's, on the goals in metres
-#: (:func:`~spmt_rl.envs.robotics.reacher_fk` of its own), so one SAC run serves both (copy its curves)
-TASKS = {"fetch-reach": ("FetchReach-v4", True, 0.05), "reacher": ("Reacher-v5", False, 0.02),
-         "reacher-joint": ("Reacher-v5", False, 0.02)}
-RAW_ENV = {k: v[0] for k, v in TASKS.items()}
+class Task(NamedTuple):
+    """What the baseline needs of a preset's task."""
+
+    env_id: str  #: the raw env SB3 learns on
+    goal_env: bool  #: a GoalEnv (SAC + HER), or a flat env (SAC)
+    #: the distance (m) within which an episode's last step is a success
+    within: float
+    #: the preset's targets as the raw env's goals (None: they are already)
+    to_raw: Callable[[np.ndarray], np.ndarray] | None = None
+
+
+def _reacher_fk(q: np.ndarray) -> np.ndarray:
+    from spmt_rl.envs.robotics import reacher_fk
+
+    return reacher_fk(q)
+
+
+#: FetchReach succeeds by its own ``is_success`` (``distance_threshold``, 5 cm); Reacher where the fingertip
+#: touches the target (their spheres' radii, 1 cm and 0.9 cm, rounded up). ``reacher-joint`` states the same
+#: goals in joint angles: its baseline is Reacher's, on the goals in metres, so one SAC run serves both (copy
+#: its curves)
+TASKS = {"fetch-reach": Task("FetchReach-v4", True, 0.05), "reacher": Task("Reacher-v5", False, 0.02),
+         "reacher-joint": Task("Reacher-v5", False, 0.02, to_raw=_reacher_fk)}
 
 
 def pilco_curve(preset: str, seed: int, goals: np.ndarray, runs: Path, partial: Path) -> dict:
@@ -73,7 +89,7 @@ def pilco_curve(preset: str, seed: int, goals: np.ndarray, runs: Path, partial: 
     from spmt_rl.experiments.presets import PRESETS, make_env
     from spmt_rl.experiments.runs import train
 
-    p, within = PRESETS[preset], TASKS[preset][2]
+    p, within = PRESETS[preset], TASKS[preset].within
     env = make_env(p.env_id, **p.env_kwargs)
     run_dir = runs / f"{preset}-seed{seed}"
     curve = {"seed": seed, "run_dir": str(run_dir), "steps": [], "success": [], "final_distance": [],
@@ -109,7 +125,7 @@ def sb3_curve(preset: str, seed: int, goals: np.ndarray, budgets, test_seed: int
     from stable_baselines3 import SAC, HerReplayBuffer
     from stable_baselines3.common.callbacks import BaseCallback
 
-    env_id, goal_env, within = TASKS[preset]
+    env_id, goal_env, within, _ = TASKS[preset]
     if goal_env:
         import gymnasium_robotics
 
@@ -212,14 +228,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="default: runs/robotics/<preset>-vs-her (a GoalEnv), runs/robotics/<preset>-vs-sac")
     ap.add_argument("--figure", type=Path, default=None, help="also save the figure here (e.g. under docs/figures/)")
     args = ap.parse_args(argv)
-    goal_env = TASKS[args.preset][1]
+    task = TASKS[args.preset]
+    goal_env = task.goal_env
     label = "SAC + HER" if goal_env else "SAC"
     if args.out is None:
         args.out = Path("runs/robotics") / f"{args.preset}-vs-{'her' if goal_env else 'sac'}"
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
     torch.set_num_threads(1)
 
-    from spmt_rl.envs.robotics import reacher_fk
     from spmt_rl.experiments.presets import PRESETS, make_env
 
     p = PRESETS[args.preset]
@@ -235,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
         (path.parent / "partial" / path.name).unlink(missing_ok=True)
         return curve
 
-    raw_goals = reacher_fk(goals) if args.preset == "reacher-joint" else goals
+    raw_goals = goals if task.to_raw is None else task.to_raw(goals)
     partial = args.out / "curves" / "partial"
     pilco = [cached(f"{args.preset}-seed{s}", lambda s=s: pilco_curve(args.preset, s, goals, args.runs,
                                                                       partial / f"{args.preset}-seed{s}.json"))
@@ -258,11 +274,11 @@ def main(argv: list[str] | None = None) -> int:
 
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     results = {
-        "env": RAW_ENV[args.preset], "preset": args.preset, "test_goals": args.test_goals, "test_seed": args.test_seed,
+        "env": task.env_id, "preset": args.preset, "test_goals": args.test_goals, "test_seed": args.test_seed,
         "level": args.level, "pilco": pilco, "her": her,
         "pilco_steps_to_level": reached_p, "her_steps_to_level": reached_h,
         "median_ratio_her_over_pilco": (med(reached_h) / med(reached_p)) if med(reached_h) and med(reached_p) else None,
-        "success_within_m": TASKS[args.preset][2], "pilco_policy": p.agent.policy,
+        "success_within_m": task.within, "pilco_policy": p.agent.policy,
         "sb3": {"version": stable_baselines3.__version__, "algorithm": "SAC", "label": label,
                 "policy": "MultiInputPolicy" if goal_env else "MlpPolicy",
                 "replay_buffer": ("HerReplayBuffer(n_sampled_goal=4, goal_selection_strategy='future')" if goal_env

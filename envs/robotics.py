@@ -80,9 +80,14 @@ def reacher_rule(target: np.ndarray) -> str | None:
     return None
 
 
+def _reacher_joints(env, obs) -> np.ndarray:
+    """Joint angles (unwrapped, as MuJoCo integrates them) and joint velocities."""
+    return np.concatenate([env.data.qpos[:2], env.data.qvel[:2]])
+
+
 def _reacher_state(env, obs) -> np.ndarray:
-    """Joint angles (unwrapped, as MuJoCo integrates them), joint velocities, and the fingertip's (x, y)."""
-    return np.concatenate([env.data.qpos[:2], env.data.qvel[:2], env.get_body_com("fingertip")[:2]])
+    """:func:`_reacher_joints` and the fingertip's (x, y)."""
+    return np.concatenate([_reacher_joints(env, obs), env.get_body_com("fingertip")[:2]])
 
 
 def _reacher_goal(env, target: np.ndarray):
@@ -168,7 +173,7 @@ def reacher_joint(cost_width: float = 1.0, velocity_weight: float = 0.01, action
 
     names = ("q1", "q2", "q1_dot", "q2_dot")
     return GymGoalAdapter(
-        env, state=lambda env, obs: np.concatenate([env.data.qpos[:2], env.data.qvel[:2]]), state_names=names,
+        env, state=_reacher_joints, state_names=names,
         target=lambda env, obs: reacher_ik(obs[4:6], links), target_names=("goal_q1", "goal_q2"),
         target_embedding={"q1": "goal_q1", "q2": "goal_q2"},
         cost_weight={"q1": 1.0, "q2": 1.0, "q1_dot": velocity_weight, "q2_dot": velocity_weight},
